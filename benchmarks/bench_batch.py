@@ -3,7 +3,7 @@
     python benchmarks/bench_batch.py [--sizes 1 10 40 160 640] [--opensim 40] [--rtol 1e-6]
 
 Model: 72 compliant-tendon muscles + 80 ligaments (eq. 1-4), gravity, torso fixed; each impact a
-half-sine push on the skull mass centre (posterior or lateral, 40-120 N, 10-100 ms), float64.
+half-sine push on the skull mass centre (posterior or lateral, 30-80 N, 20-100 ms), float64.
 Reports per batch size: compile time (lower + compile), run time of the compiled call, solver
 steps, and accuracy against a tight-tolerance run (rtol 1e-10) of the first runs. Then the first
 ``--opensim`` impacts run in the OpenSim 4.6 twin one after another, against the same batch in
@@ -39,8 +39,8 @@ OUT = Path(__file__).resolve().parent / "results"
 
 def impact_spec(k: int, t_end=0.3, muscles="compliant", ligament_rate=True):
     rng = np.random.default_rng(1000 + k)
-    peak = rng.uniform(40.0, 120.0)
-    dur = rng.uniform(0.01, 0.1)
+    peak = rng.uniform(30.0, 80.0)  # mild impacts, the order of the study's (the rig's ~65 N)
+    dur = rng.uniform(0.02, 0.1)
     lateral = k % 2 == 1
     t = np.linspace(0.03, 0.03 + dur, 41)
     f = peak * np.sin(np.pi * (t - 0.03) / dur)
