@@ -7,10 +7,16 @@ nothing partial (outputs are written whole, at the end, and only on success).
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
 USER_ERRORS = (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+
+# Modules that add a command: each defines ``add_parser(subparsers)`` (which sets ``func``) and
+# keeps its heavy imports inside the command function, so that ``--help`` stays fast.
+COMMAND_MODULES: tuple[str, ...] = ()
 
 
 class CommandError(Exception):
@@ -201,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_study)
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"{__package__}.{name}").add_parser(sub)
     return p
 
 
