@@ -90,20 +90,21 @@ def vec3(v) -> np.ndarray:
     return np.array([v.get(i) for i in range(3)])
 
 
-def apply_scenario(model, spec: dict, coordinate_names, com_skull=None):
+def apply_scenario(model, spec: dict, coordinate_names, com_skull=None, exported: bool = False):
     """Configure an OpenSim twin (before ``initSystem``) for a neckjax scenario dict.
 
     Supports what both simulators share: muscles none/rigid/compliant (DeGroote-Fregly, activation
     dynamics ignored, constant activation), bushings on/off, gravity, a point load on a body in the
     ground frame, locked coordinates. Ligaments have no OpenSim counterpart with the paper's rate
-    law and must be off.
+    law: they must be off or quasi-static (``ligament_rate`` false). ``exported``: the model is a
+    ``python -m neckjax export-osim`` file, which already holds its ligaments and muscles.
     """
     osim = _osim()
     opts = spec.get("model", {})
-    if opts.get("ligaments", True):
-        if opts.get("ligament_rate", True):
-            raise ValueError("the OpenSim twin has no rate-dependent ligaments: set model.ligaments false "
-                             "or model.ligament_rate false")
+    if opts.get("ligaments", True) and opts.get("ligament_rate", True):
+        raise ValueError("the OpenSim twin has no rate-dependent ligaments: set model.ligaments false "
+                         "or model.ligament_rate false")
+    if opts.get("ligaments", True) and not exported:
         add_ligaments(model)
     mode = opts.get("muscles", "rigid")
     fs = m_forces = model.getForceSet()  # noqa: F841
@@ -111,13 +112,16 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None):
         f = fs.get(i)
         if f.getConcreteClassName() == "BushingForce":
             f.set_appliesForce(bool(opts.get("bushings", False)))
+        if f.getConcreteClassName() == "Ligament":
+            f.set_appliesForce(bool(opts.get("ligaments", True)))
     if mode == "none":
         for i in range(m_forces.getSize()):
             f = m_forces.get(i)
             if "Muscle" in f.getConcreteClassName():
                 f.set_appliesForce(False)
     else:
-        osim.DeGrooteFregly2016Muscle.replaceMuscles(model)
+        if not exported:
+            osim.DeGrooteFregly2016Muscle.replaceMuscles(model)
         act = spec.get("activation", {})
         ctrl = osim.PrescribedController()
         ctrl.setName("constant_activation")
@@ -136,7 +140,7 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None):
             ctrl.prescribeControlForActuator(name, osim.Constant(float(a)))
         model.addController(ctrl)
     if not opts.get("gravity", True):
-        model.setGravity(osim.Vec3(0, 0, 0))
+        model.set_gravity(osim.Vec3(0, 0, 0))
     load = spec.get("load")
     if load:
         if load.get("frame", "ground") != "ground":
@@ -174,8 +178,9 @@ def _group_of(name):
 
 
 def simulate_twin(spec: dict, osim_path=DEFAULT_OSIM, bodies_csv=PARAMS_DIR / "bodies.csv",
-                  accuracy: float = 1e-9, coordinate_names=None):
-    """Run a neckjax scenario dict in the OpenSim twin.
+                  accuracy: float = 1e-9, coordinate_names=None, exported: bool = False):
+    """Run a neckjax scenario dict in the OpenSim twin (``exported``: in an exported model file,
+    ``osim_path``, as it is).
 
     Returns ``(ts, q, u)`` at the scenario's output times (``t_end``, ``output_dt``), and the
     wall time of the integration alone.
@@ -183,9 +188,12 @@ def simulate_twin(spec: dict, osim_path=DEFAULT_OSIM, bodies_csv=PARAMS_DIR / "b
     import time
 
     osim = _osim()
-    m, _ = build_twin(osim_path, bodies_csv)
+    if exported:
+        m = osim.Model(str(osim_path))
+    else:
+        m, _ = build_twin(osim_path, bodies_csv)
     names = coordinate_names or free_coordinates(m)
-    apply_scenario(m, spec, names)
+    apply_scenario(m, spec, names, exported=exported)
     s = m.initSystem()
     if spec.get("model", {}).get("muscles", "rigid") != "none":
         m.equilibrateMuscles(s)
