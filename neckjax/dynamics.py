@@ -85,12 +85,15 @@ def _X_up(q, X_T, axis, slope, d):
     return xform(R.T @ E_T, r_T)
 
 
-def aba(model: Model, q, qd, tau, free=None):
+def aba(model: Model, q, qd, tau, free=None, base_v=None, base_a=None):
     """Forward dynamics qdd = M^-1 (tau - C) by the articulated-body algorithm.
 
     Args:
         q, qd, tau: coordinates, rates, applied generalized forces, shape (n_dof,).
         free: optional (n_dof,) mask; dofs with 0 are locked (qdd = 0; they must have qd = 0).
+        base_v, base_a: optional (6,) spatial velocity and acceleration of a moving root body (a
+            prescribed torso motion), in root coordinates; ``tau`` must then hold the applied
+            forces computed in the root's frame. None: the root is fixed (an inertial frame).
     """
     parent, X_T, S, I, axis, slope = links(model)
     n = len(parent)
@@ -101,7 +104,10 @@ def aba(model: Model, q, qd, tau, free=None):
     for i in range(n):
         Xup[i] = _X_up(q, X_T, axis, slope, i)
         vJ = S[i] * qd[i]
-        v[i] = vJ if parent[i] < 0 else Xup[i] @ v[parent[i]] + vJ
+        if parent[i] >= 0:
+            v[i] = Xup[i] @ v[parent[i]] + vJ
+        else:
+            v[i] = vJ if base_v is None else Xup[i] @ base_v + vJ
         c[i] = crm(v[i]) @ vJ
         IA[i] = I[i]
         pA[i] = crf(v[i]) @ (I[i] @ v[i])
@@ -119,7 +125,10 @@ def aba(model: Model, q, qd, tau, free=None):
     # --- pass 3: accelerations (root to leaves) -----------------------------------------------
     a, qdd = [None] * n, [None] * n
     for i in range(n):
-        a_p = jnp.zeros(6, dtype=dt) if parent[i] < 0 else Xup[i] @ a[parent[i]]
+        if parent[i] >= 0:
+            a_p = Xup[i] @ a[parent[i]]
+        else:
+            a_p = jnp.zeros(6, dtype=dt) if base_a is None else Xup[i] @ base_a
         a_i = a_p + c[i]
         qdd[i] = m[i] * (u[i] - U[i] @ a_i) / d[i]
         a[i] = a_i + S[i] * qdd[i]

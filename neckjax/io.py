@@ -190,7 +190,7 @@ def write_text_atomic(text: str, path: str | Path) -> None:
 # --- scenarios ----------------------------------------------------------------------------------
 
 SCENARIO_KEYS = {"name", "model", "activation", "initial", "load", "scale", "t_end", "output_dt", "locked",
-                 "solver"}
+                 "solver", "torso"}
 MODEL_KEYS = {"muscles", "ligaments", "bushings", "gravity", "fiber_damping", "log_base", "smooth_ligaments",
               "ligament_rate"}
 LOAD_KEYS = {"body", "point", "frame", "t", "force"}
@@ -371,7 +371,12 @@ def build_scenario(model, spec: dict, where: str = "scenario"):
                       ligament_rate=m.get("ligament_rate", True), load_frame=frame, load_body=body,
                       **solver_opts)
     dtype = model.joints.axis.dtype
+    torso = None
+    if "torso" in spec:
+        from .torso import build_torso_motion
+
+        torso = build_torso_motion(spec["torso"], where, dtype=dtype)
     f = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
     scenario = Scenario(q0=f(q0), u0=f(u0), activation=f(a), fiber_damping=f(fiber_damping), load_t=f(lt),
-                        load_force=f(lf), load_point=f(p), free=f(free), ts=f(ts))
+                        load_force=f(lf), load_point=f(p), free=f(free), ts=f(ts), torso=torso)
     return scenario, options, {k: float(v) for k, v in scale.items()}

@@ -30,6 +30,7 @@ from .forces import muscle as muscle_law
 from .forces.ligament import ligament_force
 from .model import Model
 from .spatial import safe_norm
+from .torso import TorsoMotion, base_motion
 
 MUSCLE_MODES = ("none", "rigid", "compliant")
 MAX_CONTRACTION_VELOCITY = 10.0  # l_opt/s, as DeGrooteFregly2016Muscle.replaceMuscles sets it
@@ -99,6 +100,7 @@ class Scenario(eqx.Module):
     load_point: Float[Array, "3"]  # m, in the load body's frame
     free: Float[Array, " n_dof"]  # 1 = free, 0 = locked at q0
     ts: Float[Array, " n_out"]  # output times, s (ts[0] = start)
+    torso: TorsoMotion | None = None  # prescribed torso motion (neckjax.torso); None: fixed torso
 
 
 class Trajectory(eqx.Module):
@@ -244,9 +246,14 @@ def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: E
                                        model.bushings.damping)
     else:
         bus = jnp.zeros_like(kin.bushing_angle)
-    grav = (model.bodies.mass[:, None] * model.gravity[None, :] if options.gravity
-            else jnp.zeros((len(model.topology.body_names), 3), dtype=dt))
+    g = model.gravity
     f = F.external.load_force(t, scenario.load_t, scenario.load_force)
+    if scenario.torso is not None:  # the kinematics are in the moving torso's frame
+        R0 = base_motion(scenario.torso, t)[0]
+        g = R0.T @ g
+        f = f if options.load_frame == "body" else R0.T @ f
+    grav = (model.bodies.mass[:, None] * g[None, :] if options.gravity
+            else jnp.zeros((len(model.topology.body_names), 3), dtype=dt))
     ext = kin.R[options.load_body] @ f if options.load_frame == "body" else f
     return ElementForces(muscle=mf, ligament=lig, bushing=bus, gravity=grav, external=ext, fiber_rate=fiber_rate)
 
@@ -291,7 +298,11 @@ def vector_field(t, y: State, args):
     kin = element_kinematics(model, scenario, options, y.q, y.u)
     forces = element_forces(model, options, scenario, t, kin, y.fiber)
     tau = jnp.einsum("bsk,bs->k", kin.J, body_wrenches(model, options, kin, forces))
-    qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free)
+    if scenario.torso is None:
+        qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free)
+    else:
+        _, base_v, base_a = base_motion(scenario.torso, t)
+        qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=base_v, base_a=base_a)
     return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate)
 
 

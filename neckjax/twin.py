@@ -162,6 +162,8 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None, exported
                 fn.addPoint(float(ti), float(v))
         pf.setForceFunctions(funcs[0], funcs[1], funcs[2])
         model.addForce(pf)
+    if "torso" in spec:
+        prescribe_torso(model, spec["torso"])
     for c in spec.get("locked", []):
         model.getCoordinateSet().get(c).setDefaultLocked(True)
     for k, v in spec.get("initial", {}).items():
@@ -246,3 +248,31 @@ def add_ligaments(model, ligaments_csv=PARAMS_DIR / "ligaments.csv", scale: dict
         path.appendNewPathPoint(f"{r.ligament}_2", model.getBodySet().get(r.body2), osim.Vec3(r.x2_m, r.y2_m, r.z2_m))
         model.addForce(L)
     return lig
+
+
+def prescribe_torso(model, torso: dict):
+    """Prescribe the ground joint's six coordinates (before ``initSystem``) for a scenario's torso
+    motion of one segment given by accelerations: each channel is then the cubic
+    x(t) = v0 t + a0 t^2 / 2 + (a1 - a0) t^3 / (6 T), an OpenSim ``PolynomialFunction``, valid
+    for 0 <= t <= T (run no longer than T)."""
+    from .torso import TORSO_COORDINATES
+
+    osim = _osim()
+    t = torso.get("t", [])
+    if len(t) != 2 or t[0] != 0.0 or set(torso) - {"t", "acceleration", "angular_acceleration", "velocity",
+                                                    "angular_velocity"}:
+        raise ValueError("the twin supports torso motions of one segment from t = 0 given by accelerations")
+    T = float(t[1])
+    rows = []
+    for acc, vel in (("acceleration", "velocity"), ("angular_acceleration", "angular_velocity")):
+        a = np.asarray(torso.get(acc, [[0.0] * 3] * 2), float)
+        v0 = np.asarray(torso.get(vel, [0.0] * 3), float)
+        rows += [((a[1, k] - a[0, k]) / (6 * T), a[0, k] / 2, v0[k], 0.0) for k in range(3)]
+    cset = model.getCoordinateSet()
+    for name, c in zip(TORSO_COORDINATES, rows):
+        coord = cset.get(name)
+        coord.setDefaultLocked(False)
+        coord.setDefaultValue(0.0)
+        coord.setDefaultSpeedValue(float(c[2]))
+        coord.setDefaultIsPrescribed(True)
+        coord.set_prescribed_function(osim.PolynomialFunction(osim.Vector(list(map(float, c)))))

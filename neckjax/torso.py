@@ -1,0 +1,182 @@
+"""Prescribed torso motion (sled tests): the torso's translation and rotation as time series.
+
+The torso (T1 and below, the root body) follows a prescribed rigid motion instead of being fixed:
+its six coordinates are those of the .osim's ground joint, in its order and meaning,
+
+    spine_tx spine_ty spine_tz   translation of a torso point (m, ground frame; default the
+                                 torso's body origin, the ground joint's child frame)
+    gndpitch gndroll gndyaw      body-fixed rotations about z, x, y (rad), R = Rz Rx Ry
+
+Each channel is a C2 piecewise cubic in time whose second derivative is piecewise linear between
+samples ``t`` and zero outside them (the motion goes on at constant rate before the first and
+after the last sample). Given accelerations, the cubic is their exact double integral (from the
+initial rates); given displacements or angles, it is their natural cubic spline.
+
+The dynamics run in the torso's frame: gravity and ground-frame loads are rotated into it, and
+the torso's spatial velocity and acceleration enter the articulated-body algorithm as those of
+its root (Featherstone's moving base), so the coordinates ``q`` stay relative to the torso.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .spatial import axis_angle
+
+TORSO_COORDINATES = ("spine_tx", "spine_ty", "spine_tz", "gndpitch", "gndroll", "gndyaw")
+
+
+class TorsoMotion(eqx.Module):
+    """Knots of the six torso channels: value, rate and second derivative at each sample time."""
+
+    t: Float[Array, " n_knots"]  # s, increasing
+    x: Float[Array, "n_knots 6"]  # m (translations), rad (angles)
+    v: Float[Array, "n_knots 6"]  # m/s, rad/s
+    a: Float[Array, "n_knots 6"]  # m/s^2, rad/s^2
+    point: Float[Array, "3"]  # m, torso frame: the point whose translation the channels give
+
+
+def rotation(theta):
+    """Torso orientation (torso -> ground) of the angles (gndpitch, gndroll, gndyaw): Rz Rx Ry."""
+    e = jnp.eye(3, dtype=jnp.result_type(theta))
+    return axis_angle(e[2], theta[0]) @ axis_angle(e[0], theta[1]) @ axis_angle(e[1], theta[2])
+
+
+def channels(motion: TorsoMotion, t):
+    """(x, v, a) of the six channels at time ``t`` (each (6,)): the piecewise cubic of the knots."""
+    tk = motion.t
+    n = tk.shape[0]
+    if n == 1:
+        dt = t - tk[0]
+        return motion.x[0] + motion.v[0] * dt, motion.v[0], jnp.zeros_like(motion.a[0])
+    k = jnp.clip(jnp.searchsorted(tk, t, side="right") - 1, 0, n - 2)
+    h = tk[k + 1] - tk[k]
+    tau = jnp.clip(t - tk[k], 0.0, h)
+    x0, v0, a0, a1 = motion.x[k], motion.v[k], motion.a[k], motion.a[k + 1]
+    j = (a1 - a0) / h  # jerk of the segment
+    x = x0 + v0 * tau + a0 * tau ** 2 / 2 + j * tau ** 3 / 6
+    v = v0 + a0 * tau + j * tau ** 2 / 2
+    a = a0 + j * tau
+    # outside the samples: constant rate from the end knot
+    before, after = t < tk[0], t > tk[-1]
+    x = jnp.where(before, motion.x[0] + motion.v[0] * (t - tk[0]),
+                  jnp.where(after, motion.x[-1] + motion.v[-1] * (t - tk[-1]), x))
+    v = jnp.where(before, motion.v[0], jnp.where(after, motion.v[-1], v))
+    a = jnp.where(before | after, 0.0, a)
+    return x, v, a
+
+
+def base_motion(motion: TorsoMotion, t):
+    """The torso at time ``t``: orientation R (torso -> ground) and its spatial velocity and
+    acceleration (angular; linear of the torso origin), in torso coordinates (Featherstone's
+    spatial acceleration: the time derivative of the body-coordinate velocity)."""
+    x, v, a = channels(motion, t)
+    theta, theta_d, theta_dd = x[3:], v[3:], a[3:]
+
+    def omega_body(th, thd):
+        R, Rd = jax.jvp(rotation, (th,), (thd,))
+        W = R.T @ Rd
+        return jnp.stack([W[2, 1], W[0, 2], W[1, 0]])
+
+    R = rotation(theta)
+    w, w_d = jax.jvp(omega_body, (theta, theta_d), (theta_d, theta_dd))
+    r = motion.point
+    v_P = R.T @ v[:3]  # velocity of the point, torso coordinates
+    a_P = R.T @ a[:3] - jnp.cross(w, v_P)  # its spatial acceleration (linear part)
+    v_base = jnp.concatenate([w, v_P - jnp.cross(w, r)])
+    a_base = jnp.concatenate([w_d, a_P - jnp.cross(w_d, r)])
+    return R, v_base, a_base
+
+
+def _np(x, what, where, shape_tail):
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: torso.{what} must be numbers") from None
+    if a.shape[1:] != shape_tail or not np.all(np.isfinite(a)):
+        raise ValueError(f"{where}: torso.{what} must be finite numbers of shape (n,{','.join(map(str, shape_tail))}), "
+                         f"got shape {a.shape}")
+    return a
+
+
+def _from_accelerations(t, acc, v0):
+    """Knots of the exact double integral of piecewise-linear accelerations (x(t0) = 0)."""
+    n = t.size
+    x, v = np.zeros_like(acc), np.zeros_like(acc)
+    v[0] = v0
+    for k in range(n - 1):
+        h = t[k + 1] - t[k]
+        v[k + 1] = v[k] + h * (acc[k] + acc[k + 1]) / 2
+        x[k + 1] = x[k] + v[k] * h + h ** 2 * (2 * acc[k] + acc[k + 1]) / 6
+    return x, v, acc.copy()
+
+
+def _from_values(t, val):
+    """Knots of the natural cubic spline through the samples."""
+    if t.size == 1:
+        return val.copy(), np.zeros_like(val), np.zeros_like(val)
+    from scipy.interpolate import CubicSpline
+
+    s = CubicSpline(t, val, axis=0, bc_type="natural")
+    return val.copy(), s(t, 1), s(t, 2)
+
+
+TORSO_KEYS = {"t", "acceleration", "displacement", "velocity", "angular_acceleration", "rotation",
+              "angular_velocity", "point"}
+
+
+def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> TorsoMotion:
+    """Validate a scenario's ``"torso"`` object and build its :class:`TorsoMotion`.
+
+    Fields: ``t`` (s, increasing); translation as ``acceleration`` (m/s^2) or ``displacement``
+    (m), ground frame, of ``point`` ([x, y, z] m in the torso frame, default [0, 0, 0], the torso
+    origin); rotation as ``angular_acceleration`` (rad/s^2) or ``rotation`` (rad): second
+    derivatives or values of (gndpitch, gndroll, gndyaw); ``velocity`` / ``angular_velocity``
+    ([3], rates at t[0], with accelerations only; default 0). One row of 3 per time. Missing
+    translation or rotation: none.
+    """
+    if not isinstance(spec, dict) or set(spec) - TORSO_KEYS:
+        bad = sorted(set(spec) - TORSO_KEYS) if isinstance(spec, dict) else spec
+        raise ValueError(f"{where}: torso: unknown field(s) {bad}; fields: {sorted(TORSO_KEYS)}")
+    if "t" not in spec:
+        raise ValueError(f"{where}: torso.t (sample times, s) is missing")
+    t = _np(spec["t"], "t", where, ())
+    if t.ndim != 1 or t.size == 0:
+        raise ValueError(f"{where}: torso.t must be a non-empty list of times")
+    if np.any(np.diff(t) <= 0):
+        i = int(np.argmax(np.diff(t) <= 0)) + 1
+        raise ValueError(f"{where}: torso.t must be increasing (sample {i}: {t[i]} after {t[i - 1]})")
+    parts = []
+    for acc_key, val_key, rate_key in (("acceleration", "displacement", "velocity"),
+                                       ("angular_acceleration", "rotation", "angular_velocity")):
+        if acc_key in spec and val_key in spec:
+            raise ValueError(f"{where}: torso: give {acc_key} or {val_key}, not both")
+        if rate_key in spec and acc_key not in spec:
+            raise ValueError(f"{where}: torso.{rate_key} goes with torso.{acc_key} (a spline of "
+                             f"{val_key} sets its own rates)")
+        for key in (acc_key, val_key):
+            if key in spec:
+                arr = _np(spec[key], key, where, (3,))
+                if arr.shape[0] != t.size:
+                    raise ValueError(f"{where}: torso.{key} must hold one [x, y, z] per time ({t.size}), "
+                                     f"got {arr.shape[0]}")
+        if acc_key in spec:
+            v0 = _np(spec.get(rate_key, [0.0, 0.0, 0.0]), rate_key, where, ())
+            if v0.shape != (3,):
+                raise ValueError(f"{where}: torso.{rate_key} must be [x, y, z]")
+            parts.append(_from_accelerations(t, _np(spec[acc_key], acc_key, where, (3,)), v0))
+        elif val_key in spec:
+            parts.append(_from_values(t, _np(spec[val_key], val_key, where, (3,))))
+        else:
+            z = np.zeros((t.size, 3))
+            parts.append((z, z, z))
+    point = _np(spec.get("point", [0.0, 0.0, 0.0]), "point", where, ())
+    if point.shape != (3,):
+        raise ValueError(f"{where}: torso.point must be [x, y, z] (m, torso frame)")
+    f = (lambda x: jnp.asarray(x, dtype=dtype))
+    return TorsoMotion(t=f(t), x=f(np.hstack([parts[0][0], parts[1][0]])), v=f(np.hstack([parts[0][1], parts[1][1]])),
+                       a=f(np.hstack([parts[0][2], parts[1][2]])), point=f(point))
