@@ -1,0 +1,738 @@
+"""Parameter sweeps: scale factors x subjects x conditions, sharded over devices, streamed, resumable.
+
+``python -m neckjax sweep SPEC.json --out DIR`` runs every combination of
+
+- a **scale point**: multiplicative factors keyed as in scenarios and the fitter
+  (``<parameter>`` or ``<parameter>:<group>``, :data:`neckjax.model.SCALE_PARAMETERS`), given as a
+  grid (every combination of per-key values) or a list of dicts;
+- a **base run**: either a cohort's subject-specific runs (the study's subject models, activation
+  sets and loads, :func:`neckjax.study.build_runs`) filtered by subject and condition, or a list
+  of scenario objects (the ``simulate`` format) on the base model,
+
+in chunks of a fixed size. Each chunk is one compiled call whose batch axis is sharded over every
+device (``jax.shard_map`` over a one-axis mesh: all local devices, and with ``jax.distributed`` all
+devices of all processes). Each finished chunk is written at once as its own file
+(``DIR/chunks/chunk_<k>.csv``, atomically) and ``DIR/results.csv`` is rebuilt from them, so an
+interrupted sweep resumes at the first missing chunk and loses only the chunk in flight; the
+chunks are fixed by the spec (recorded in ``DIR/sweep.json``), so a resumed table equals an
+uninterrupted one.
+
+Per impact the table holds small outputs only: the scale factors, solver status and steps, peak
+head angles (sagittal, about z; coronal, about x), peak angular velocity, angular acceleration
+and mass-centre linear acceleration of the skull, and for cohort runs the normalised angular
+impulse shares of the study's analysis (:func:`neckjax.analysis.analyse_run`) in the
+acceleration and deceleration phases.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+SPEC_KEYS = {"scale", "cohort", "subjects", "conditions", "scenarios", "t_end", "output_dt", "muscles",
+             "strength_reference", "solver", "chunk", "lanes", "precision", "impulses"}
+SHARE_PHASES = ("acceleration", "deceleration")
+SHARE_CONTRIBUTORS = ("active_muscle", "passive_muscle", "ligament", "gravity")
+PEAK_COLUMNS = ("peak_angle_z_rad", "peak_angle_x_rad", "peak_omega_rad_s", "peak_alpha_rad_s2", "peak_acc_m_s2")
+MAX_AUTO_CHUNK = 64
+AUTO_LANES = {"cpu": 8, "gpu": 128, "cuda": 128, "rocm": 128, "tpu": 128}  # impacts per vmapped group
+MEMORY_FRACTION = 0.5  # of the memory available (host: MemAvailable; GPU: the device's limit)
+
+
+# --- the spec -------------------------------------------------------------------------------------
+
+def read_spec(path) -> dict:
+    """Read and check a sweep spec (JSON object); ValueError naming the file on bad input."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        spec = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    check_spec(spec, str(path))
+    return spec
+
+
+def check_spec(spec: dict, where: str = "sweep spec") -> None:
+    if not isinstance(spec, dict):
+        raise ValueError(f"{where}: a sweep spec is a JSON object")
+    unknown = set(spec) - SPEC_KEYS
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {sorted(unknown)}; fields: {sorted(SPEC_KEYS)}")
+    if ("scenarios" in spec) == ("cohort" in spec):
+        raise ValueError(f"{where}: give either \"cohort\" (with optional subjects, conditions) or \"scenarios\"")
+    if "scenarios" in spec:
+        for k in ("subjects", "conditions", "strength_reference", "muscles", "t_end", "output_dt"):
+            if k in spec:
+                raise ValueError(f"{where}: {k!r} belongs to cohort sweeps; scenarios carry their own")
+        sc = spec["scenarios"]
+        if not isinstance(sc, list) or not sc or not all(isinstance(s, dict) for s in sc):
+            raise ValueError(f"{where}: scenarios must be a non-empty list of scenario objects")
+    prec = spec.get("precision", "float64")
+    if prec not in ("float64", "float32"):
+        raise ValueError(f"{where}: precision must be \"float64\" or \"float32\", got {prec!r}")
+    chunk = spec.get("chunk", "auto")
+    if chunk != "auto" and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"{where}: chunk must be a positive integer or \"auto\", got {chunk!r}")
+    lanes = spec.get("lanes", "auto")
+    if lanes != "auto" and (isinstance(lanes, bool) or not isinstance(lanes, int) or lanes < 1):
+        raise ValueError(f"{where}: lanes must be a positive integer or \"auto\", got {lanes!r}")
+    if not isinstance(spec.get("impulses", True), bool):
+        raise ValueError(f"{where}: impulses must be true or false")
+
+
+def scale_points(spec_scale, where: str = "sweep spec") -> list[dict]:
+    """The scale points of ``spec["scale"]``: ``{"grid": {key: [values]}}`` (every combination, the
+    last key varying fastest), ``{"list": [{key: factor}, ...]}``, or absent (one point, no scaling)."""
+    if spec_scale is None:
+        return [{}]
+    if not isinstance(spec_scale, dict) or len(spec_scale) != 1 or next(iter(spec_scale)) not in ("grid", "list"):
+        raise ValueError(f"{where}: scale must be {{\"grid\": {{key: [values]}}}} or {{\"list\": [{{key: factor}}]}}")
+    kind, body = next(iter(spec_scale.items()))
+    if kind == "grid":
+        if not isinstance(body, dict) or not body:
+            raise ValueError(f"{where}: scale.grid must be a non-empty object {{key: [values]}}")
+        for k, v in body.items():
+            if not isinstance(v, list) or not v:
+                raise ValueError(f"{where}: scale.grid.{k} must be a non-empty list of factors")
+        keys = list(body)
+        points = [dict(zip(keys, combo)) for combo in itertools.product(*(body[k] for k in keys))]
+    else:
+        if not isinstance(body, list) or not body or not all(isinstance(p, dict) for p in body):
+            raise ValueError(f"{where}: scale.list must be a non-empty list of objects {{key: factor}}")
+        points = [dict(p) for p in body]
+    for i, p in enumerate(points):
+        for k, v in p.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{where}: scale factor {k!r} of point {i} must be a positive number, got {v!r}")
+        points[i] = {k: float(v) for k, v in p.items()}
+    return points
+
+
+def spec_hash(spec: dict) -> str:
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# --- the plan: base runs x scale points ----------------------------------------------------------
+
+@dataclass
+class BaseRun:
+    """One base run (subject x condition, or one scenario): its model, scenario and study run."""
+
+    subject: str
+    condition: str
+    model: object  # neckjax.model.Model (before the sweep's scale factors)
+    scenario: object  # neckjax.simulate.Scenario
+    run: object = None  # neckjax.study.Run for cohort runs (impulse analysis), else None
+
+
+@dataclass
+class Plan:
+    base_model: object
+    options: object  # neckjax.simulate.Options
+    runs: list  # BaseRun
+    points: list  # scale dicts
+    scale_keys: tuple
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_impacts(self) -> int:
+        return len(self.runs) * len(self.points)
+
+    def impact(self, i: int) -> tuple[int, int]:
+        """(scale point index, base run index) of impact ``i`` (scale point varies slowest)."""
+        return divmod(i, len(self.runs))
+
+
+def _retime(scenario, t_end: float, dt: float):
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    n = int(round(t_end / dt))
+    if n < 1 or abs(n * dt - t_end) > 1e-9 * t_end:
+        raise ValueError(f"t_end ({t_end}) must be a positive whole multiple of output_dt ({dt})")
+    ts = jnp.asarray(np.linspace(0.0, t_end, n + 1), dtype=scenario.ts.dtype)
+    if scenario.ts.ndim == 2:
+        ts = jnp.broadcast_to(ts, (scenario.ts.shape[0], ts.size))
+    return eqx.tree_at(lambda s: s.ts, scenario, ts)
+
+
+def _pad_loads(scenarios):
+    """Pad every scenario's load to the longest by repeating its last sample (as the study does)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    n = max(s.load_t.shape[0] for s in scenarios)
+    out = []
+    for s in scenarios:
+        k = n - s.load_t.shape[0]
+        if k:
+            s = eqx.tree_at(lambda x: (x.load_t, x.load_force), s,
+                            (jnp.concatenate([s.load_t, jnp.repeat(s.load_t[-1:], k)]),
+                             jnp.concatenate([s.load_force, jnp.repeat(s.load_force[-1:], k, axis=0)])))
+        out.append(s)
+    return out
+
+
+def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
+    """Validate ``spec`` against the model and build every base run (no simulation)."""
+    import jax
+
+    from .model import scale_mask, scale_model
+    from .simulate import Options
+
+    check_spec(spec, where)
+    points = scale_points(spec.get("scale"), where)
+    keys = tuple(dict.fromkeys(k for p in points for k in p))
+    for k in keys:
+        scale_mask(base, k)  # ValueError on an unknown key
+    solver = spec.get("solver", {})
+    if "scenarios" in spec:
+        from .io import build_scenario
+
+        runs, opts = [], None
+        names = []
+        for i, s in enumerate(spec["scenarios"]):
+            sc, opt, scale0 = build_scenario(base, s, f"{where}: scenarios[{i}]")
+            if opts is not None and opt != opts:
+                raise ValueError(f"{where}: scenarios[{i}] has other model or solver options than scenarios[0]; "
+                                 "a sweep runs one set of options")
+            if opts is not None and (sc.ts.shape != runs[0].scenario.ts.shape
+                                     or not np.array_equal(np.asarray(sc.ts), np.asarray(runs[0].scenario.ts))):
+                raise ValueError(f"{where}: scenarios[{i}] has other output times (t_end, output_dt) than "
+                                 "scenarios[0]")
+            opts = opt
+            name = s.get("name", f"scenario{i:03d}")
+            names.append(name)
+            runs.append(BaseRun(subject="", condition=name, model=scale_model(base, scale0), scenario=sc))
+        if len(set(names)) != len(names):
+            raise ValueError(f"{where}: scenario names must be unique")
+        for r, sc in zip(runs, _pad_loads([r.scenario for r in runs])):
+            r.scenario = sc
+        meta = {"source": "scenarios"}
+    else:
+        from . import study as S
+        from .cohort_io import default_cohort_dir, read_cohort
+
+        cdir = spec["cohort"]
+        if cdir not in (None, "default") and not isinstance(cdir, str):
+            raise ValueError(f"{where}: cohort must be \"default\" or a directory")
+        cohort = read_cohort(default_cohort_dir() if cdir in (None, "default") else cdir)
+        subjects = spec.get("subjects", list(cohort.subjects["subject"]))
+        conditions = spec.get("conditions", list(S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS))
+        all_conds = S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS
+        for c in conditions:
+            if c not in all_conds:
+                raise ValueError(f"{where}: unknown condition {c!r}; conditions: {', '.join(all_conds)}")
+        missing = [s for s in subjects if s not in set(cohort.subjects["subject"])]
+        if missing:
+            raise ValueError(f"{where}: subject(s) {missing} are not in the cohort")
+        if not subjects or not conditions:
+            raise ValueError(f"{where}: subjects and conditions must not be empty")
+        muscles = spec.get("muscles", "rigid")
+        if muscles not in ("rigid", "compliant", "none"):
+            raise ValueError(f"{where}: muscles must be \"rigid\", \"compliant\" or \"none\"")
+        t_end = spec.get("t_end", S.PRELOAD_S + S.DURATION_S)
+        dt = spec.get("output_dt", 0.001)
+        for name, v in (("t_end", t_end), ("output_dt", dt)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{where}: {name} must be a positive number, got {v!r}")
+        sub = cohort.subjects[cohort.subjects["subject"].isin(subjects)]
+        from .cohort_io import Cohort
+
+        cohort_sub = Cohort(subjects=sub.reset_index(drop=True), forces=cohort.forces, kinematics=cohort.kinematics,
+                            metadata=cohort.metadata, path=cohort.path) if len(sub) != len(cohort.subjects) else cohort
+        study_runs, models, _ = S.build_runs(base, cohort_sub, spec.get("strength_reference", "paper"),
+                                             log=lambda *a: None)
+        keep = [k for k, r in enumerate(study_runs) if r.condition in conditions]
+        order = sorted(keep, key=lambda k: (subjects.index(study_runs[k].subject),
+                                            conditions.index(study_runs[k].condition)))
+        scs = S.scenarios(base, [study_runs[k] for k in order])
+        scs = _retime(scs, float(t_end), float(dt))
+        runs = [BaseRun(subject=study_runs[k].subject, condition=study_runs[k].condition, model=models[k],
+                        scenario=jax.tree.map(lambda x, j=j: x[j], scs), run=study_runs[k])
+                for j, k in enumerate(order)]
+        opts = Options(muscles=muscles, **_solver_options(solver, where))
+        meta = {"source": "cohort", "cohort": cohort.metadata.get("name"),
+                "synthetic": bool(cohort.metadata.get("synthetic", False)), "t_end": float(t_end)}
+    if solver and "scenarios" in spec:
+        import dataclasses
+
+        opts = dataclasses.replace(opts, **_solver_options(solver, where))
+    log(f"sweep: {len(points)} scale point(s) x {len(runs)} base run(s) = {len(points) * len(runs)} impacts "
+        f"({opts.muscles} muscles)")
+    return Plan(base_model=base, options=opts, runs=runs, points=points, scale_keys=keys, meta=meta)
+
+
+def _solver_options(solver, where):
+    if not isinstance(solver, dict) or set(solver) - {"name", "rtol", "atol", "max_steps"}:
+        raise ValueError(f"{where}: solver must be an object {{name, rtol, atol, max_steps}}")
+    out = {}
+    if "name" in solver:
+        out["solver"] = solver["name"]
+    for k in ("rtol", "atol"):
+        if k in solver:
+            v = solver[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{where}: solver.{k} must be a positive number")
+            out[k] = float(v)
+    if "max_steps" in solver:
+        if isinstance(solver["max_steps"], bool) or not isinstance(solver["max_steps"], int) or solver["max_steps"] < 1:
+            raise ValueError(f"{where}: solver.max_steps must be a positive integer")
+        out["max_steps"] = solver["max_steps"]
+    return out
+
+
+# --- precision ------------------------------------------------------------------------------------
+
+def cast(tree, dtype):
+    """Cast every floating array leaf of a pytree (model, scenario) to ``dtype``."""
+    import jax
+    import jax.numpy as jnp
+
+    def f(x):
+        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.asarray(x, dtype=dtype)
+        return x
+
+    return jax.tree.map(f, tree)
+
+
+def chunk_inputs(plan: Plan, indices, dtype):
+    """Stacked (models, scenarios) of the impacts ``indices`` in ``dtype`` (host arrays)."""
+    import jax
+
+    from .model import scale_model
+    from .simulate import stack
+
+    models, scs = [], []
+    cache = {}
+    for i in indices:
+        p, r = plan.impact(int(i))
+        key = (p, r)
+        if key not in cache:
+            cache[key] = scale_model(plan.runs[r].model, plan.points[p])
+        models.append(cache[key])
+        scs.append(plan.runs[r].scenario)
+    m, s = stack(models), stack(scs)
+    return jax.device_get(cast(m, dtype)), jax.device_get(cast(s, dtype))
+
+
+# --- the per-impact kernel -------------------------------------------------------------------------
+
+def summarise_one(model, scenario, traj, options, impulses: bool):
+    """Outputs of one impact (jax): status, steps, peaks, and the samples the impulses need."""
+    import jax
+    import jax.numpy as jnp
+
+    from .analysis import _sample
+
+    smp = jax.vmap(_sample, in_axes=(None, None, None, 0, 0, 0, 0))(model, scenario, options, traj.ts, traj.q,
+                                                                     traj.u, traj.fiber)
+    th = jnp.unwrap(smp["theta"], axis=0)
+    d = jnp.abs(th - th[:1])
+    peaks = jnp.stack([jnp.max(d[:, 2]), jnp.max(d[:, 0]),
+                       jnp.max(jnp.linalg.norm(smp["omega"], axis=-1)),
+                       jnp.max(jnp.linalg.norm(smp["alpha"], axis=-1)),
+                       jnp.max(jnp.linalg.norm(smp["acc"], axis=-1))])
+    out = {"peaks": peaks, "result": traj.result, "num_steps": traj.num_steps}
+    if impulses:
+        out["samples"] = {k: smp[k] for k in ("theta", "omega", "alpha", "acc", "H", "P_external", "P_gravity",
+                                              "muscle_speed", "ligament_speed", "muscle_active",
+                                              "muscle_passive", "ligament_force")}
+    return out
+
+
+def summarise(model, scenario, traj, options, impulses: bool):
+    """:func:`summarise_one` over a batch (leading axis of every argument)."""
+    import jax
+
+    return jax.vmap(lambda m, s, t: summarise_one(m, s, t, options, impulses))(model, scenario, traj)
+
+
+def make_kernel(options, mesh, impulses: bool, ts, lanes: int):
+    """jit(shard_map(simulate + summarise)) over the mesh's ``batch`` axis.
+
+    Each device integrates its shard as a loop over groups of ``lanes`` impacts, each group one
+    vmapped solve. The vectorised code of a group depends on its width (XLA reduces in a
+    different order at another batch size, and this stability-limited solve turns last-bit
+    differences into other step decisions), so a fixed width is what makes an impact's result
+    independent of the chunk size, the number of devices and the number of processes.
+    The output times ``ts`` (shared by every impact of a sweep) are a compile-time constant.
+    """
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import PartitionSpec as P
+
+    from .simulate import _solve
+
+    ts = np.asarray(ts)
+
+    def one(ms):
+        m, s = ms
+        s = eqx.tree_at(lambda x: x.ts, s, jnp.asarray(ts, s.ts.dtype))
+        return summarise_one(m, s, _solve(m, s, options), options, impulses)  # _solve: simulate_batch's kernel
+
+    def local(models, scenarios):
+        return jax.lax.map(one, (models, scenarios), batch_size=lanes)
+
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P("batch"), P("batch")), out_specs=P("batch"),
+                                 check_vma=False))  # no collectives inside; equinox error_if trips the check
+
+
+def device_mesh(devices=None):
+    """A one-axis mesh ``batch`` over ``devices`` (default: every device of every process)."""
+    import jax
+
+    devices = list(devices or jax.devices())
+    return jax.make_mesh((len(devices),), ("batch",), devices=devices)
+
+
+def _to_global(tree, mesh):
+    """Host arrays (the whole batch, identical in every process) -> arrays sharded over the mesh."""
+    import jax
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    sharding = NamedSharding(mesh, P("batch"))
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(lambda x: jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx]), tree)
+
+
+def _to_host(tree):
+    import jax
+
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def memory_budget_bytes() -> tuple[int, str]:
+    """(bytes usable by one chunk per device, where the number comes from)."""
+    import jax
+
+    d = jax.local_devices()[0]
+    stats = None
+    try:
+        stats = d.memory_stats()
+    except Exception:  # noqa: BLE001  (backends without memory statistics)
+        stats = None
+    if stats and stats.get("bytes_limit"):
+        return int(MEMORY_FRACTION * stats["bytes_limit"]), f"{d.platform} bytes_limit"
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) * 1024
+                return int(MEMORY_FRACTION * avail / len(jax.local_devices())), "host MemAvailable"
+    except OSError:
+        pass
+    return 2 ** 31, "assumed 2 GiB"
+
+
+_COMPILED: dict = {}  # compiled kernels of this process, by everything that shapes them
+
+
+def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: int):
+    """Lower and compile the kernel for a chunk size; returns (compiled, bytes per impact or None)."""
+    import jax
+
+    idx = [i % plan.n_impacts for i in range(chunk)]
+    m, s = chunk_inputs(plan, idx, dtype)
+    ts = np.asarray(plan.runs[0].scenario.ts)
+    key = (plan.options, tuple(d.id for d in mesh.devices.flat), impulses, ts.tobytes(), ts.dtype.str, chunk, lanes,
+           np.dtype(dtype).str, jax.tree.structure((m, s)), tuple(x.shape for x in jax.tree.leaves((m, s))))
+    if key not in _COMPILED:
+        kernel = make_kernel(plan.options, mesh, impulses, ts, lanes)
+        _COMPILED[key] = kernel.lower(_to_global(m, mesh), _to_global(s, mesh)).compile()
+    compiled = _COMPILED[key]
+    per = None
+    try:
+        ma = compiled.memory_analysis()
+        if ma is not None:
+            total = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+            per = total / max(1, chunk // mesh.devices.size)  # per device
+    except Exception:  # noqa: BLE001  (memory analysis is not offered everywhere)
+        per = None
+    return compiled, per
+
+
+# --- host-side rows -----------------------------------------------------------------------------
+
+def rows_of_chunk(plan: Plan, indices, out, impulses: bool):
+    """One dict per impact of a finished chunk (numpy)."""
+    from .analysis import analyse_run
+
+    rows = []
+    for j, i in enumerate(indices):
+        p, r = plan.impact(int(i))
+        br = plan.runs[r]
+        row = {"impact": int(i), "scale_point": p, "subject": br.subject, "condition": br.condition}
+        for k in plan.scale_keys:
+            row[f"scale:{k}"] = plan.points[p].get(k, 1.0)
+        status = int(out["result"][j])
+        peaks = np.asarray(out["peaks"][j], dtype=np.float64)
+        ok = status == 0 and bool(np.all(np.isfinite(peaks)))
+        if status == 0 and not ok:
+            status = 2  # non-finite state without a solver error code
+        row["status"] = status
+        row["solver_steps"] = int(out["num_steps"][j])
+        for c, v in zip(PEAK_COLUMNS, peaks):
+            row[c] = float(v) if ok else float("nan")
+        if impulses and br.run is not None:
+            shares = {(ph, c): float("nan") for ph in SHARE_PHASES for c in SHARE_CONTRIBUTORS}
+            if ok:
+                s = {k: np.asarray(v[j], dtype=np.float64) for k, v in out["samples"].items()}
+                t = np.asarray(br.scenario.ts, dtype=np.float64)
+                if np.all(np.isfinite(np.concatenate([np.ravel(v) for v in s.values()]))):
+                    with np.errstate(all="ignore"):
+                        res = analyse_run(t, s, br.run, plan.base_model.topology, onset=float(br.run.load_t[0]))
+                    for subj, cond, ph, c, imp, norm in res["rows"]:
+                        if (ph, c) in shares:
+                            shares[(ph, c)] = float(norm)
+            for (ph, c), v in shares.items():
+                row[f"share_{ph}_{c}"] = v
+        rows.append(row)
+    return rows
+
+
+# --- the driver -----------------------------------------------------------------------------------
+
+def _chunk_path(out: Path, k: int) -> Path:
+    return out / "chunks" / f"chunk_{k:06d}.csv"
+
+
+def _done_chunks(out: Path, n_chunks: int, chunk: int, n_impacts: int) -> np.ndarray:
+    import pandas as pd
+
+    done = np.zeros(n_chunks, dtype=bool)
+    for k in range(n_chunks):
+        p = _chunk_path(out, k)
+        if p.is_file():
+            try:
+                df = pd.read_csv(p)
+            except (pd.errors.ParserError, pd.errors.EmptyDataError):
+                continue
+            expect = list(range(k * chunk, min((k + 1) * chunk, n_impacts)))
+            done[k] = list(df["impact"]) == expect
+    return done
+
+
+def _rebuild_table(out: Path, n_chunks: int):
+    import pandas as pd
+
+    from .io import write_csv_atomic
+
+    parts = [pd.read_csv(_chunk_path(out, k)) for k in range(n_chunks) if _chunk_path(out, k).is_file()]
+    table = pd.concat(parts, ignore_index=True).sort_values("impact", kind="stable")
+    write_csv_atomic(table, out / "results.csv")
+    return table
+
+
+def _fmt_s(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, devices=None) -> dict:
+    """Run (or resume) a sweep into ``out``; returns a summary dict.
+
+    ``max_chunks``: stop after computing this many chunks (for tests; the sweep is resumable).
+    ``devices``: the devices to shard over (default: all devices of all processes).
+    In a multi-process run (``jax.distributed``) every process calls this with the same spec;
+    process 0 alone reads and writes ``out``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from .io import write_text_atomic
+
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    out = Path(out)
+    writer = jax.process_index() == 0
+    t_start = time.perf_counter()
+    dtype = jnp.float32 if spec.get("precision", "float64") == "float32" else jnp.float64
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ValueError("float64 sweeps need jax_enable_x64 (the command line enables it)")
+    impulses = bool(spec.get("impulses", True))
+    plan = make_plan(base, spec, log=log if writer else (lambda *a: None))
+    n = plan.n_impacts
+    mesh = device_mesh(devices)
+    n_dev = mesh.devices.size
+    h = spec_hash(spec)
+    meta_path = out / "sweep.json"
+    lanes = spec.get("lanes", "auto")
+    if lanes == "auto":
+        lanes = AUTO_LANES.get(mesh.devices.flat[0].platform, AUTO_LANES["cpu"])
+    auto = spec.get("chunk", "auto") == "auto"
+    resumed = False
+    if writer and meta_path.is_file():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("spec_hash") != h:
+            raise ValueError(f"{out}: holds a different sweep (spec hash {meta.get('spec_hash')}, this spec {h}); "
+                             "choose another --out")
+        chunk, lanes, resumed = int(meta["chunk"]), int(meta["lanes"]), True
+    elif auto:  # as many lanes per device as memory and MAX_AUTO_CHUNK allow, no more than the sweep needs
+        budget, _ = memory_budget_bytes()
+        groups = max(1, min(MAX_AUTO_CHUNK // (n_dev * lanes), int(budget // (lanes * _guess_bytes_per_impact(
+            plan, dtype, impulses))), math.ceil(n / (n_dev * lanes))))
+        chunk = groups * lanes * n_dev
+    else:
+        chunk = int(spec["chunk"])
+    if jax.process_count() > 1:  # process 0 decides (it alone reads DIR)
+        from jax.experimental import multihost_utils
+
+        chunk, lanes, resumed = (int(x) for x in multihost_utils.broadcast_one_to_all(
+            np.array([chunk, lanes, int(resumed)], dtype=np.int64)))
+        resumed = bool(resumed)
+    if chunk % (n_dev * lanes):
+        raise ValueError(f"chunk ({chunk}) must be a multiple of devices x lanes ({n_dev} x {lanes})")
+    t0 = time.perf_counter()
+    compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes)
+    budget, budget_src = memory_budget_bytes()
+    while (not resumed and auto and per_impact is not None and per_impact * (chunk // n_dev) > budget
+           and chunk > n_dev * lanes):
+        chunk = max(n_dev * lanes, (chunk // 2) // (n_dev * lanes) * (n_dev * lanes))
+        compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes)
+    t_compile = time.perf_counter() - t0
+    n_chunks = math.ceil(n / chunk)
+    if writer and not resumed:
+        write_text_atomic(json.dumps({"spec_hash": h, "spec": spec, "chunk": chunk, "lanes": lanes, "n_impacts": n,
+                                      "n_chunks": n_chunks, "devices": n_dev, "processes": jax.process_count(),
+                                      "precision": str(np.dtype(dtype)), "options": _options_dict(plan.options),
+                                      "plan": plan.meta}, indent=1) + "\n", meta_path)
+    done = _done_chunks(out, n_chunks, chunk, n) if writer else np.zeros(n_chunks, dtype=bool)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        done = np.asarray(multihost_utils.broadcast_one_to_all(done.astype(np.int32))).astype(bool)
+    todo = [k for k in range(n_chunks) if not done[k]]
+    if writer:
+        mem = f", {per_impact / 2**20:.1f} MiB per impact ({budget_src})" if per_impact else ""
+        log(f"sweep: {n} impacts in {n_chunks} chunk(s) of {chunk} over {n_dev} device(s) x {chunk // n_dev // lanes} "
+            f"group(s) of {lanes} lanes "
+            f"({jax.process_count()} process(es)), {np.dtype(dtype)}; compiled in {t_compile:.1f} s{mem}; "
+            f"{int(done.sum())} chunk(s) already done")
+    timing = []
+    computed = 0
+    t_loop = time.perf_counter()
+    done_impacts = sum(min((k + 1) * chunk, n) - k * chunk for k in range(n_chunks) if done[k])
+    for k in todo:
+        if max_chunks is not None and computed >= max_chunks:
+            break
+        tc = time.perf_counter()
+        indices = [k * chunk + j for j in range(chunk)]
+        real = [i for i in indices if i < n]
+        padded = [i if i < n else real[-1] for i in indices]  # the last chunk repeats its last impact
+        m, s = chunk_inputs(plan, padded, dtype)
+        res = _to_host(compiled(_to_global(m, mesh), _to_global(s, mesh)))
+        n_real = len(real)
+        res = jax.tree.map(lambda x, n_real=n_real: np.asarray(x)[:n_real], res)
+        if writer:
+            import pandas as pd
+
+            from .io import write_csv_atomic
+
+            rows = rows_of_chunk(plan, real, res, impulses)
+            write_csv_atomic(pd.DataFrame(rows), _chunk_path(out, k))
+            _rebuild_table(out, n_chunks)
+        wall = time.perf_counter() - tc
+        computed += 1
+        done_impacts += len(real)
+        timing.append({"chunk": k, "impacts": len(real), "wall_s": wall, "impacts_per_s": len(real) / wall})
+        if writer:
+            el = time.perf_counter() - t_loop
+            rate = sum(t["impacts"] for t in timing) / el
+            eta = (n - done_impacts) / rate if rate > 0 else float("inf")
+            log(f"sweep: chunk {k + 1}/{n_chunks}: {len(real)} impacts in {wall:.1f} s ({len(real) / wall:.2f} "
+                f"impacts/s); {done_impacts}/{n} done ({100 * done_impacts / n:.0f} %), "
+                f"{rate:.2f} impacts/s overall, ETA {_fmt_s(eta)}")
+    complete = done_impacts == n
+    if writer and n_chunks and not _chunk_path(out, 0).parent.is_dir():
+        _chunk_path(out, 0).parent.mkdir(parents=True, exist_ok=True)
+    if writer and complete and not (out / "results.csv").is_file():
+        _rebuild_table(out, n_chunks)
+    if writer and timing:
+        import pandas as pd
+
+        from .io import write_csv_atomic
+
+        tpath = out / "timing.csv"
+        prev = pd.read_csv(tpath) if tpath.is_file() else None
+        df = pd.DataFrame(timing)
+        write_csv_atomic(pd.concat([prev, df], ignore_index=True) if prev is not None else df, tpath)
+    return {"n_impacts": n, "chunk": chunk, "lanes": lanes, "n_chunks": n_chunks, "devices": n_dev, "complete": complete,
+            "computed_chunks": computed, "compile_s": t_compile, "bytes_per_impact": per_impact,
+            "wall_s": time.perf_counter() - t_start, "timing": timing}
+
+
+def _options_dict(opt):
+    import dataclasses
+
+    return {k: (v if not isinstance(v, float) or math.isfinite(v) else str(v)) for k, v in dataclasses.asdict(opt).items()}
+
+
+def _guess_bytes_per_impact(plan: Plan, dtype, impulses: bool) -> float:
+    """A generous estimate before compiling: outputs and per-sample analysis intermediates."""
+    t = plan.base_model.topology
+    n_out = int(plan.runs[0].scenario.ts.shape[-1])
+    n_state = 2 * t.n_dof + (len(t.muscle_names) if plan.options.muscles == "compliant" else 0)
+    per_sample = 3 * n_state + 6 * (len(t.muscle_names) + len(t.ligament_names)) + 30 * len(t.body_names) * t.n_dof
+    return 4.0 * n_out * per_sample * np.dtype(dtype).itemsize
+
+
+# --- command line ------------------------------------------------------------------------------------
+
+def add_parser(subparsers) -> None:
+    s = subparsers.add_parser(
+        "sweep", help="parameter sweep: scale factors x subjects x conditions, sharded, resumable",
+        description="Run every scale point of SPEC.json on every base run (cohort subjects x conditions, or "
+                    "scenarios), in chunks sharded over all devices; results stream to DIR/results.csv and an "
+                    "interrupted sweep resumes where it stopped (README: 'Sweeps').")
+    s.add_argument("spec", type=Path, help="SPEC.json (format: README, 'Sweeps')")
+    s.add_argument("--out", type=Path, required=True, help="output directory (resumed when it holds this sweep)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
+    s.add_argument("--coordinator", default=None,
+                   help="multi-process run: coordinator HOST:PORT for jax.distributed (with --num-processes, "
+                        "--process-id); every process runs the same command")
+    s.add_argument("--num-processes", type=int, default=None)
+    s.add_argument("--process-id", type=int, default=None)
+    s.add_argument("--quiet", action="store_true", help="no progress messages")
+    s.set_defaults(func=_cmd_sweep)
+
+
+def _cmd_sweep(args) -> int:
+    spec = read_spec(args.spec)
+    from .cli import CommandError, _enable_x64
+
+    _enable_x64("float64")  # float32 sweeps cast their own inputs
+    import jax
+
+    if args.coordinator or args.num_processes or args.process_id is not None:
+        if not (args.coordinator and args.num_processes and args.process_id is not None):
+            raise CommandError("--coordinator, --num-processes and --process-id go together")
+        if not 0 <= args.process_id < args.num_processes:
+            raise CommandError("--process-id must lie in [0, --num-processes)")
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    from .model import load_model
+
+    log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+    model = load_model(args.params)
+    res = run_sweep(model, spec, args.out, log=log)
+    if jax.process_index() == 0:
+        print(f"sweep of {res['n_impacts']} impacts ({res['n_chunks']} chunks of {res['chunk']}, {res['devices']} "
+              f"device(s)) written to {args.out / 'results.csv'} in {res['wall_s']:.0f} s")
+    return 0

@@ -1,0 +1,115 @@
+"""Sweeps: plan, rows, streaming and resume (in process, one device), spec errors."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from neckjax import sweep as W
+from neckjax.cli import main
+from neckjax.io import build_scenario
+from neckjax.model import scale_model
+from neckjax.simulate import simulate_batch, stack
+
+
+def push(name, direction, peak=60.0):
+    t = [0.0, 0.005, 0.012, 0.02]
+    f = [[peak * s * d for d in direction] for s in (0.0, 1.0, 1.0, 0.0)]
+    return {"name": name, "model": {"muscles": "none", "ligaments": True}, "load": {"t": t, "force": f},
+            "t_end": 0.02, "output_dt": 0.002}
+
+
+def small_spec(**kw):
+    spec = {"scenarios": [push("posterior", (-1.0, 0.0, 0.0)), push("lateral", (0.0, 0.0, 1.0))],
+            "scale": {"list": [{"E_lin": 1.0}, {"E_lin": 0.5, "m_rate": 2.0}, {"E_lin:ALL": 3.0}]},
+            "chunk": 4, "lanes": 2}
+    spec.update(kw)
+    return spec
+
+
+def test_scale_points_grid_and_list():
+    g = W.scale_points({"grid": {"a": [1, 2], "b": [3, 4, 5]}})
+    assert len(g) == 6 and g[0] == {"a": 1.0, "b": 3.0} and g[1] == {"a": 1.0, "b": 4.0} and g[5] == {"a": 2.0, "b": 5.0}
+    assert W.scale_points(None) == [{}]
+    for bad in ({"grid": {"a": []}}, {"list": [{"a": -1}]}, {"list": [{"a": True}]}, {"grid": {}}, {"both": 1}):
+        with pytest.raises(ValueError):
+            W.scale_points(bad)
+
+
+def test_sweep_resumes_to_the_uninterrupted_table(model, tmp_path):
+    spec = small_spec()
+    full = W.run_sweep(model, spec, tmp_path / "full", log=lambda *a: None)
+    assert full["complete"] and full["n_impacts"] == 6 and full["n_chunks"] == 2
+    a = pd.read_csv(tmp_path / "full" / "results.csv")
+    assert list(a["impact"]) == list(range(6)) and (a["status"] == 0).all()
+    assert list(a["condition"]) == ["posterior", "lateral"] * 3
+    assert list(a["scale:E_lin"]) == [1.0, 1.0, 0.5, 0.5, 1.0, 1.0]
+    assert list(a["scale:E_lin:ALL"]) == [1.0, 1.0, 1.0, 1.0, 3.0, 3.0]
+    assert list(a["scale:m_rate"]) == [1.0, 1.0, 2.0, 2.0, 1.0, 1.0]
+
+    # interrupted after the first chunk: the table holds that chunk; a second call finishes it
+    part = W.run_sweep(model, spec, tmp_path / "part", log=lambda *a: None, max_chunks=1)
+    assert not part["complete"] and part["computed_chunks"] == 1
+    assert list(pd.read_csv(tmp_path / "part" / "results.csv")["impact"]) == [0, 1, 2, 3]
+    rest = W.run_sweep(model, spec, tmp_path / "part", log=lambda *a: None)
+    assert rest["complete"] and rest["computed_chunks"] == 1  # chunk 0 was not recomputed
+    assert (tmp_path / "part" / "results.csv").read_bytes() == (tmp_path / "full" / "results.csv").read_bytes()
+
+    # a chunk file that is not whole is recomputed
+    bad = tmp_path / "part" / "chunks" / "chunk_000001.csv"
+    bad.write_text(bad.read_text().splitlines()[0] + "\n")
+    again = W.run_sweep(model, spec, tmp_path / "part", log=lambda *a: None)
+    assert again["computed_chunks"] == 1
+    assert (tmp_path / "part" / "results.csv").read_bytes() == (tmp_path / "full" / "results.csv").read_bytes()
+
+    # another spec into the same directory is refused
+    with pytest.raises(ValueError, match="different sweep"):
+        W.run_sweep(model, small_spec(chunk=2), tmp_path / "part", log=lambda *a: None)
+
+
+def test_rows_equal_direct_runs(model, tmp_path):
+    """Each row is its scale point applied to its scenario: peaks equal a run of simulate_batch."""
+    spec = small_spec()
+    W.run_sweep(model, spec, tmp_path / "s", log=lambda *a: None)
+    table = pd.read_csv(tmp_path / "s" / "results.csv")
+    for i in (3, 4):  # lateral with E_lin 0.5 and m_rate 2; posterior with E_lin:ALL 3
+        p, r = divmod(i, 2)
+        sc_spec = dict(spec["scenarios"][r], scale=spec["scale"]["list"][p])
+        sc, opt, scale = build_scenario(model, sc_spec)
+        m = scale_model(model, scale)
+        # a batch as wide as the sweep's lanes (the width, not the other members, shapes the result)
+        ms, ss = stack([m] * spec["lanes"]), stack([sc] * spec["lanes"])
+        traj = simulate_batch(ms, ss, opt, model_batched=True)
+        out = jax.jit(lambda mm, s_, tr, o=opt: W.summarise(mm, s_, tr, o, False))(ms, ss, traj)
+        np.testing.assert_allclose(table.loc[i, list(W.PEAK_COLUMNS)].to_numpy(float), np.asarray(out["peaks"][0]),
+                                   rtol=1e-12, atol=1e-15)
+        assert table.loc[i, "solver_steps"] == int(traj.num_steps[0])
+    # the scale factors matter: E_lin:ALL x3 changes the posterior run's peaks
+    assert abs(table.loc[4, "peak_omega_rad_s"] - table.loc[0, "peak_omega_rad_s"]) > 1e-6
+
+
+def test_cast_to_float32(model):
+    sc, _, _ = build_scenario(model, push("p", (-1.0, 0.0, 0.0)))
+    m32, s32 = W.cast(model, jnp.float32), W.cast(sc, jnp.float32)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((m32, s32)) if jnp.issubdtype(x.dtype, jnp.floating))
+    assert m32.topology == model.topology
+
+
+def test_cli_spec_errors(tmp_path, capsys):
+    cases = [({"scenarios": [push("a", (1, 0, 0))], "bogus": 1}, "unknown field"),
+             ({"scenarios": [push("a", (1, 0, 0))], "scale": {"list": [{"E_lin": 0}]}}, "positive"),
+             ({"scenarios": [push("a", (1, 0, 0))], "scale": {"list": [{"nope": 2}]}}, "unknown scale key"),
+             ({"cohort": "default", "conditions": ["sideways"]}, "unknown condition"),
+             ({"cohort": "default", "scenarios": []}, "either"),
+             ({"scenarios": [push("a", (1, 0, 0)), dict(push("b", (1, 0, 0)), t_end=0.04)]}, "output times"),
+             ({"scenarios": [push("a", (1, 0, 0))], "precision": "float16"}, "precision")]
+    for spec, msg in cases:
+        p = tmp_path / "spec.json"
+        p.write_text(json.dumps(spec))
+        assert main(["sweep", str(p), "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "o" / "results.csv").exists()
