@@ -85,7 +85,7 @@ def _X_up(q, X_T, axis, slope, d):
     return xform(R.T @ E_T, r_T)
 
 
-def aba(model: Model, q, qd, tau, free=None, base_v=None, base_a=None):
+def aba(model: Model, q, qd, tau, free=None, base_v=None, base_a=None, base_f=None):
     """Forward dynamics qdd = M^-1 (tau - C) by the articulated-body algorithm.
 
     Args:
@@ -94,12 +94,21 @@ def aba(model: Model, q, qd, tau, free=None, base_v=None, base_a=None):
         base_v, base_a: optional (6,) spatial velocity and acceleration of a moving root body (a
             prescribed torso motion), in root coordinates; ``tau`` must then hold the applied
             forces computed in the root's frame. None: the root is fixed (an inertial frame).
+        base_f: a floating root (free torso, Featherstone's floating-base ABA): the generalized
+            force of the root's six velocity coordinates, i.e. the total applied wrench on every
+            body about the root origin (moment; force), root coordinates, with ``base_v`` its
+            spatial velocity. Then ``base_a`` is solved for and ``(qdd, base_a)`` is returned.
     """
     parent, X_T, S, I, axis, slope = links(model)
     n = len(parent)
     dt = S.dtype
     m = jnp.ones(n, dtype=dt) if free is None else jnp.asarray(free, dtype=dt)
     Xup, v, c, IA, pA = [None] * n, [None] * n, [None] * n, [None] * n, [None] * n
+    floating = base_f is not None
+    if floating:
+        B = model.bodies
+        I0 = mcI(B.mass[0], B.com[0], B.inertia[0])
+        IA0, pA0 = I0, crf(base_v) @ (I0 @ base_v) - base_f
     # --- pass 1: velocities, bias accelerations, rigid-body inertias (root to leaves) ---------
     for i in range(n):
         Xup[i] = _X_up(q, X_T, axis, slope, i)
@@ -122,6 +131,13 @@ def aba(model: Model, q, qd, tau, free=None, base_v=None, base_a=None):
             pa = pA[i] + Ia @ c[i] + m[i] * U[i] * u[i] / d[i]
             IA[parent[i]] = IA[parent[i]] + Xup[i].T @ Ia @ Xup[i]
             pA[parent[i]] = pA[parent[i]] + Xup[i].T @ pa
+        elif floating:
+            Ia = IA[i] - m[i] * jnp.outer(U[i], U[i]) / d[i]
+            pa = pA[i] + Ia @ c[i] + m[i] * U[i] * u[i] / d[i]
+            IA0 = IA0 + Xup[i].T @ Ia @ Xup[i]
+            pA0 = pA0 + Xup[i].T @ pa
+    if floating:
+        base_a = -jnp.linalg.solve(IA0, pA0)
     # --- pass 3: accelerations (root to leaves) -----------------------------------------------
     a, qdd = [None] * n, [None] * n
     for i in range(n):
@@ -132,7 +148,7 @@ def aba(model: Model, q, qd, tau, free=None, base_v=None, base_a=None):
         a_i = a_p + c[i]
         qdd[i] = m[i] * (u[i] - U[i] @ a_i) / d[i]
         a[i] = a_i + S[i] * qdd[i]
-    return jnp.stack(qdd)
+    return (jnp.stack(qdd), base_a) if floating else jnp.stack(qdd)
 
 
 def rnea(model: Model, q, qd, qdd, gravity: bool = False):

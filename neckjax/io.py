@@ -192,7 +192,7 @@ def write_text_atomic(text: str, path: str | Path) -> None:
 SCENARIO_KEYS = {"name", "model", "activation", "initial", "load", "scale", "t_end", "output_dt", "locked",
                  "solver", "torso"}
 MODEL_KEYS = {"muscles", "ligaments", "bushings", "gravity", "fiber_damping", "log_base", "smooth_ligaments",
-              "ligament_rate"}
+              "ligament_rate", "torso"}
 LOAD_KEYS = {"body", "point", "frame", "t", "force"}
 
 
@@ -272,15 +272,28 @@ def build_scenario(model, spec: dict, where: str = "scenario"):
         raise ValueError(f"{where}: compliant tendons need every activation > 0 (the explicit tendon "
                          "dynamics divide by it)")
 
+    torso_mode = m.get("torso", "fixed")
+    if torso_mode not in ("fixed", "free"):
+        raise ValueError(f"{where}: model.torso must be \"fixed\" or \"free\", got {torso_mode!r}")
+    if torso_mode == "free" and "torso" in spec:
+        raise ValueError(f"{where}: a prescribed torso motion (\"torso\") needs model.torso \"fixed\", not \"free\"")
+    from .torso import TORSO_COORDINATES
+
     q0 = np.zeros(t.n_dof)
     u0 = np.zeros(t.n_dof)
+    x0, v0 = np.zeros(6), np.zeros(6)
     init = spec.get("initial", {})
     if not isinstance(init, dict):
         raise ValueError(f"{where}: initial must be an object {{coordinate: value}}")
     for key, v in init.items():
         base, speed = (key[:-6], True) if key.endswith("_speed") else (key, False)
+        if torso_mode == "free" and base in TORSO_COORDINATES:
+            (v0 if speed else x0)[TORSO_COORDINATES.index(base)] = _number(v, f"{where}: initial.{key}")
+            continue
         if base not in t.coordinate_names:
-            raise ValueError(f"{where}: initial: unknown coordinate {key!r}")
+            extra = f" (torso coordinates {', '.join(TORSO_COORDINATES)} need model.torso \"free\")" \
+                if base in TORSO_COORDINATES else ""
+            raise ValueError(f"{where}: initial: unknown coordinate {key!r}{extra}")
         (u0 if speed else q0)[t.coordinate_names.index(base)] = _number(v, f"{where}: initial.{key}")
     free = np.ones(t.n_dof)
     locked = spec.get("locked", [])
@@ -369,14 +382,21 @@ def build_scenario(model, spec: dict, where: str = "scenario"):
                       log_base=math.e if log_base == "e" else 10.0,
                       smooth_ligaments=m.get("smooth_ligaments", False),
                       ligament_rate=m.get("ligament_rate", True), load_frame=frame, load_body=body,
-                      **solver_opts)
+                      free_torso=torso_mode == "free", **solver_opts)
     dtype = model.joints.axis.dtype
-    torso = None
+    torso = torso_state0 = None
     if "torso" in spec:
         from .torso import build_torso_motion
 
         torso = build_torso_motion(spec["torso"], where, dtype=dtype)
     f = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
+    if torso_mode == "free":
+        from .torso import free_initial_state
+
+        if abs(x0[4]) >= np.pi / 2:
+            raise ValueError(f"{where}: initial.gndroll must lie within (-90, 90) deg")
+        torso_state0 = f(free_initial_state(f(x0), f(v0)))
     scenario = Scenario(q0=f(q0), u0=f(u0), activation=f(a), fiber_damping=f(fiber_damping), load_t=f(lt),
-                        load_force=f(lf), load_point=f(p), free=f(free), ts=f(ts), torso=torso)
+                        load_force=f(lf), load_point=f(p), free=f(free), ts=f(ts), torso=torso,
+                        torso_state0=torso_state0)
     return scenario, options, {k: float(v) for k, v in scale.items()}

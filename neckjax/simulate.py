@@ -30,6 +30,7 @@ from .forces import muscle as muscle_law
 from .forces.ligament import ligament_force
 from .model import Model
 from .spatial import safe_norm
+from . import torso as torso_lib
 from .torso import TorsoMotion, base_motion
 
 MUSCLE_MODES = ("none", "rigid", "compliant")
@@ -50,6 +51,7 @@ class Options:
         ligament_rate: the rate factor of eq. 4 on (default); off = quasi-static ligaments (m_rate = 0).
         load_frame: "ground" or "body": the frame the external force is given in.
         load_body: index of the body the external load acts on.
+        free_torso: the torso is a free body (6 DOF) instead of fixed to ground.
         rtol, atol: step-size controller tolerances; max_steps: the solver's step budget.
         solver: "tsit5" (default), "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
         dt0: first step (s). Explicit rather than diffrax's estimate, whose trial evaluation put
@@ -65,6 +67,7 @@ class Options:
     ligament_rate: bool = True
     load_frame: str = "ground"
     load_body: int = 8
+    free_torso: bool = False
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 30_000
@@ -86,6 +89,7 @@ class State(eqx.Module):
     q: Float[Array, " n_dof"]
     u: Float[Array, " n_dof"]
     fiber: Float[Array, " n_fiber"]  # normalised tendon forces (compliant) or shape (0,)
+    torso: Float[Array, "13"] | None = None  # free torso: position, quaternion, spatial velocity
 
 
 class Scenario(eqx.Module):
@@ -101,6 +105,7 @@ class Scenario(eqx.Module):
     free: Float[Array, " n_dof"]  # 1 = free, 0 = locked at q0
     ts: Float[Array, " n_out"]  # output times, s (ts[0] = start)
     torso: TorsoMotion | None = None  # prescribed torso motion (neckjax.torso); None: fixed torso
+    torso_state0: Float[Array, "13"] | None = None  # free torso (Options.free_torso): initial state
 
 
 class Trajectory(eqx.Module):
@@ -110,6 +115,7 @@ class Trajectory(eqx.Module):
     fiber: Float[Array, "*batch n_out n_fiber"]
     result: Array  # per run: 0 successful, 1 max_steps reached, 2 other solver failure
     num_steps: Array
+    torso: Float[Array, "*batch n_out 13"] | None = None  # free torso states (neckjax.torso)
 
     @property
     def ok(self):
@@ -222,8 +228,12 @@ class ElementForces(eqx.Module):
 
 
 def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: ElementKinematics,
-                   fiber) -> ElementForces:
-    """Forces stage: every force law at the element kinematics ``kin``."""
+                   fiber, base_R=None) -> ElementForces:
+    """Forces stage: every force law at the element kinematics ``kin``.
+
+    ``base_R``: orientation of a free torso (the kinematics are then in its frame); a prescribed
+    torso motion's is read from the scenario.
+    """
     M, L = model.muscles, model.ligaments
     dt = kin.com.dtype
     mf, fiber_rate = None, jnp.zeros_like(fiber)
@@ -248,8 +258,8 @@ def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: E
         bus = jnp.zeros_like(kin.bushing_angle)
     g = model.gravity
     f = F.external.load_force(t, scenario.load_t, scenario.load_force)
-    if scenario.torso is not None:  # the kinematics are in the moving torso's frame
-        R0 = base_motion(scenario.torso, t)[0]
+    if scenario.torso is not None or base_R is not None:  # the kinematics are in the moving torso's frame
+        R0 = base_R if base_R is not None else base_motion(scenario.torso, t)[0]
         g = R0.T @ g
         f = f if options.load_frame == "body" else R0.T @ f
     grav = (model.bodies.mass[:, None] * g[None, :] if options.gravity
@@ -295,6 +305,8 @@ def generalized_forces(model: Model, options: Options, scenario: Scenario, t, q,
 def vector_field(t, y: State, args):
     """kinematics -> forces -> dynamics."""
     model, scenario, options = args
+    if options.free_torso:
+        return _free_torso_vector_field(t, y, model, scenario, options)
     kin = element_kinematics(model, scenario, options, y.q, y.u)
     forces = element_forces(model, options, scenario, t, kin, y.fiber)
     tau = jnp.einsum("bsk,bs->k", kin.J, body_wrenches(model, options, kin, forces))
@@ -306,17 +318,33 @@ def vector_field(t, y: State, args):
     return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate)
 
 
+def _free_torso_vector_field(t, y: State, model, scenario, options):
+    """The same stages with a free torso: in its frame, its own equation in the floating-base ABA."""
+    R0 = torso_lib.quaternion_rotation(y.torso[3:7])
+    kin = element_kinematics(model, scenario, options, y.q, y.u)
+    forces = element_forces(model, options, scenario, t, kin, y.fiber, base_R=R0)
+    W = body_wrenches(model, options, kin, forces)
+    tau = jnp.einsum("bsk,bs->k", kin.J, W)
+    qdd, base_a = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=y.torso[7:],
+                               base_f=torso_lib.base_wrench(kin.o, W))
+    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate,
+                 torso=torso_lib.free_derivative(y.torso, base_a))
+
+
 def initial_state(model: Model, options: Options, scenario: Scenario) -> State:
     """Initial state: q0, u0, and compliant tendons in equilibrium (as OpenSim's equilibrateMuscles)."""
     q0, u0 = scenario.q0, scenario.u0 * scenario.free
+    if options.free_torso and scenario.torso_state0 is None:
+        raise ValueError("a free torso needs the scenario's torso_state0 (build it with build_scenario)")
+    x0 = scenario.torso_state0 if options.free_torso else None
     if options.muscles != "compliant":
-        return State(q=q0, u=u0, fiber=jnp.zeros((0,), dtype=q0.dtype))
+        return State(q=q0, u=u0, fiber=jnp.zeros((0,), dtype=q0.dtype), torso=x0)
     M = model.muscles
     lMT, vMT = K.muscle_lengths_and_speeds(model, q0, u0)
     eq = muscle_law.compliant_tendon_equilibrium(
         M.optimal_fiber_length, M.tendon_slack_length, M.pennation_angle_at_optimal, MAX_CONTRACTION_VELOCITY,
         lMT, vMT, scenario.activation, fiber_damping=scenario.fiber_damping)
-    return State(q=q0, u=u0, fiber=eq.fT)
+    return State(q=q0, u=u0, fiber=eq.fT, torso=x0)
 
 
 SOLVERS = {"tsit5": diffrax.Tsit5, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
@@ -340,7 +368,8 @@ def _solve(model: Model, scenario: Scenario, options: Options):
     ys = sol.ys
     code = jnp.where(sol.result == diffrax.RESULTS.successful, 0,
                      jnp.where(sol.result == diffrax.RESULTS.max_steps_reached, 1, 2))
-    return Trajectory(ts=sol.ts, q=ys.q, u=ys.u, fiber=ys.fiber, result=code, num_steps=sol.stats["num_steps"])
+    return Trajectory(ts=sol.ts, q=ys.q, u=ys.u, fiber=ys.fiber, result=code, num_steps=sol.stats["num_steps"],
+                      torso=ys.torso)
 
 
 @eqx.filter_jit

@@ -177,6 +177,105 @@ def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> Torso
     point = _np(spec.get("point", [0.0, 0.0, 0.0]), "point", where, ())
     if point.shape != (3,):
         raise ValueError(f"{where}: torso.point must be [x, y, z] (m, torso frame)")
-    f = (lambda x: jnp.asarray(x, dtype=dtype))
+    def f(x):
+        return jnp.asarray(x, dtype=dtype)
+
     return TorsoMotion(t=f(t), x=f(np.hstack([parts[0][0], parts[1][0]])), v=f(np.hstack([parts[0][1], parts[1][1]])),
                        a=f(np.hstack([parts[0][2], parts[1][2]])), point=f(point))
+
+
+# --- free torso (6 DOF) -------------------------------------------------------------------------
+# State of a free torso, 13 numbers: origin position p (3, m, ground), unit quaternion (w, x, y, z)
+# of the orientation (torso -> ground), spatial velocity in torso coordinates: angular velocity
+# (3, rad/s) and velocity of the origin (3, m/s).
+
+
+def quaternion_rotation(qt):
+    """Rotation matrix of a (normalised here) quaternion (w, x, y, z)."""
+    w, x, y, z = qt / jnp.sqrt(jnp.sum(qt * qt))
+    return jnp.stack([jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+                      jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+                      jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])])
+
+
+def rotation_quaternion(R):
+    """Unit quaternion (w, x, y, z) of a rotation matrix (numpy; Shepperd's method)."""
+    R = np.asarray(R, float)
+    tr = np.trace(R)
+    k = int(np.argmax([tr, R[0, 0], R[1, 1], R[2, 2]]))
+    if k == 0:
+        w = np.sqrt(1 + tr) / 2
+        q = [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)]
+    else:
+        i, j, n = k - 1, k % 3, (k + 1) % 3
+        s = np.sqrt(1 + R[i, i] - R[j, j] - R[n, n]) * 2
+        q = [0.0] * 4
+        q[0] = (R[n, j] - R[j, n]) / s
+        q[1 + i] = s / 4
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + n] = (R[n, i] + R[i, n]) / s
+    q = np.asarray(q)
+    return q if q[0] >= 0 else -q
+
+
+def angles(R):
+    """(gndpitch, gndroll, gndyaw) of a torso orientation R = Rz Rx Ry (|gndroll| < 90 deg)."""
+    return jnp.stack([jnp.arctan2(-R[0, 1], R[1, 1]), jnp.arcsin(jnp.clip(R[2, 1], -1.0, 1.0)),
+                      jnp.arctan2(-R[2, 0], R[2, 2])])
+
+
+def _omega_body(theta, theta_d):
+    R, Rd = jax.jvp(rotation, (theta,), (theta_d,))
+    W = R.T @ Rd
+    return jnp.stack([W[2, 1], W[0, 2], W[1, 0]])
+
+
+def free_initial_state(values, rates):
+    """The 13-number free-torso state of the torso coordinates (``TORSO_COORDINATES`` order) and
+    their rates: ground position and angles, their time derivatives."""
+    values, rates = jnp.asarray(values), jnp.asarray(rates)
+    R = rotation(values[3:])
+    qt = jnp.asarray(rotation_quaternion(np.asarray(R)), dtype=values.dtype)
+    w = _omega_body(values[3:], rates[3:])
+    return jnp.concatenate([values[:3], qt, w, R.T @ rates[:3]])
+
+
+def free_derivative(state, base_a):
+    """d state / dt of a free torso with spatial acceleration ``base_a`` (torso coordinates).
+
+    p' = R v, quaternion' = q (0, w) / 2, and the body-coordinate velocity's derivative is the
+    spatial acceleration (Featherstone)."""
+    qt, w, v = state[3:7], state[7:10], state[10:13]
+    R = quaternion_rotation(qt)
+    s, x = qt[0], qt[1:]
+    q_dot = 0.5 * jnp.concatenate([-(x @ w)[None], s * w + jnp.cross(x, w)])
+    return jnp.concatenate([R @ v, q_dot, base_a])
+
+
+def free_coordinates(state):
+    """Torso coordinates and their rates (each (6,), ``TORSO_COORDINATES`` order) of a free-torso
+    state: ground position and angles (gndpitch gndroll gndyaw), their time derivatives."""
+    R = quaternion_rotation(state[3:7])
+    th = angles(R)
+    E = jax.jacfwd(lambda thd: _omega_body(th, thd))(jnp.zeros(3, dtype=state.dtype))
+    return (jnp.concatenate([state[:3], th]),
+            jnp.concatenate([R @ state[10:13], jnp.linalg.solve(E, state[7:10])]))
+
+
+def base_wrench(o, W):
+    """Total wrench about the torso origin (moment; force) of body wrenches ``W`` (n_bodies, 6;
+    moment about each body origin ``o``; force), all in torso coordinates."""
+    return jnp.concatenate([jnp.sum(W[:, :3] + jnp.cross(o, W[:, 3:]), axis=0), jnp.sum(W[:, 3:], axis=0)])
+
+
+def torso_table(table, states):
+    """Append a free torso's coordinates (``TORSO_COORDINATES``: m, rad) and ``<name>_speed``
+    (m/s, rad/s) to a trajectory table, from its states (n_out, 13)."""
+    x, v = jax.vmap(free_coordinates)(jnp.asarray(states))
+    x, v = np.asarray(x), np.asarray(v)
+    table = table.copy()
+    for k, n in enumerate(TORSO_COORDINATES):
+        table[n] = x[:, k]
+    for k, n in enumerate(TORSO_COORDINATES):
+        table[f"{n}_speed"] = v[:, k]
+    return table

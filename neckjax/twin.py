@@ -164,6 +164,11 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None, exported
         model.addForce(pf)
     if "torso" in spec:
         prescribe_torso(model, spec["torso"])
+    if opts.get("torso", "fixed") == "free":  # the ground joint's six coordinates, unlocked
+        from .torso import TORSO_COORDINATES
+
+        for name in TORSO_COORDINATES:
+            model.getCoordinateSet().get(name).setDefaultLocked(False)
     for c in spec.get("locked", []):
         model.getCoordinateSet().get(c).setDefaultLocked(True)
     for k, v in spec.get("initial", {}).items():

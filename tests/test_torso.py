@@ -1,8 +1,9 @@
 """Prescribed torso motion (sled tests): against OpenSim 4.6, zero motion, constant acceleration.
 
-OpenSim references: tests/data/torso/<case>.json (the scenario, a torso motion of one segment of
+OpenSim references: tests/data/torso/<case>.json (the scenario: a torso motion of one segment of
 linear accelerations) and .npz (the OpenSim 4.6 twin with its ground joint's six coordinates
-prescribed by the same cubics, RungeKuttaMerson at accuracy 1e-9), written by
+prescribed by the same cubics; RungeKuttaMerson at
+accuracy 1e-9; coordinates: the 20 of the neck, then the six of the ground joint), written by
 tests/opensim/make_torso_reference.py.
 """
 
@@ -18,7 +19,7 @@ from conftest import DATA
 
 from neckjax.io import build_scenario
 from neckjax.simulate import simulate
-from neckjax.torso import base_motion, build_torso_motion, channels, rotation
+from neckjax.torso import TORSO_COORDINATES, base_motion, build_torso_motion, channels, rotation
 
 TRAJ_TOL = 1e-4  # rad, every coordinate and output sample (observed ~1e-11)
 
@@ -76,14 +77,18 @@ def test_constant_acceleration_equals_inertial_load(model, fixed_run):
 def test_prescribed_torso_equals_opensim(model, case):
     spec = _case(case)
     ref = np.load(DATA / "torso" / f"{case}.npz")
-    assert tuple(ref["coordinates"]) == model.topology.coordinate_names
+    n = model.topology.n_dof
+    assert tuple(ref["coordinates"]) == model.topology.coordinate_names + TORSO_COORDINATES
     sc, opt, _ = build_scenario(model, spec)
     traj = simulate(model, sc, dataclasses.replace(opt, rtol=RTOL, atol=ATOL))
     assert int(traj.result) == 0
-    err = np.abs(np.asarray(traj.q) - ref["q"]).max()
-    print(f"{case}: max |q - q_opensim| = {err:.1e} rad (motion range {np.ptp(ref['q'], axis=0).max():.2f})")
+    err = np.abs(np.asarray(traj.q) - ref["q"][:, :n]).max()
+    print(f"{case}: max |q - q_opensim| = {err:.1e} rad (motion range {np.ptp(ref['q'][:, :n], axis=0).max():.2f})")
     assert err < TRAJ_TOL
-    assert np.ptp(ref["q"], axis=0).max() > 0.1
+    assert np.ptp(ref["q"][:, :n], axis=0).max() > 0.1
+    # OpenSim's prescribed ground-joint coordinates are neckjax's torso channels
+    x = np.asarray(jax.vmap(lambda t: channels(sc.torso, t)[0])(jnp.asarray(ref["ts"])))
+    np.testing.assert_allclose(x, ref["q"][:, n:], rtol=0, atol=1e-12)
 
 
 def test_base_motion_equals_finite_differences():

@@ -1,5 +1,7 @@
 """Write tests/data/torso/<case>.npz: OpenSim 4.6 trajectories of the twin with its ground joint's
-six coordinates prescribed (a sled-like torso motion), for the scenarios tests/data/torso/*.json.
+six coordinates prescribed (a sled-like torso motion) or free (``"model": {"torso": "free"}``),
+for the scenarios tests/data/torso/*.json. The 20 neck coordinates come first, then the six of
+the ground joint (spine_tx spine_ty spine_tz gndpitch gndroll gndyaw).
 
 Needs the opensim extra. Run from the repository root:
     python tests/opensim/make_torso_reference.py [CASE ...]
@@ -14,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from neckjax import twin
+from neckjax.torso import TORSO_COORDINATES
 
 DIR = Path(__file__).resolve().parent.parent / "data" / "torso"
 
@@ -24,7 +27,7 @@ def main(cases):
             continue
         spec = json.loads(path.read_text())
         m, _ = twin.build_twin()
-        names = twin.free_coordinates(m)
+        names = twin.free_coordinates(m) + list(TORSO_COORDINATES)
         ts, q, u, wall = twin.simulate_twin(spec, accuracy=1e-9, coordinate_names=names)
         np.savez_compressed(path.with_suffix(".npz"), ts=ts, q=q, u=u, coordinates=np.array(names),
                             wall_s=wall, accuracy=1e-9, opensim_version=np.array(twin._osim().GetVersion()))
