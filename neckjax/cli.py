@@ -16,7 +16,7 @@ USER_ERRORS = (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryEr
 
 # Modules that add a command: each defines ``add_parser(subparsers)`` (which sets ``func``) and
 # keeps its heavy imports inside the command function, so that ``--help`` stays fast.
-COMMAND_MODULES: tuple[str, ...] = ("export_osim",)
+COMMAND_MODULES: tuple[str, ...] = ("sweep", "fit", "export_osim")
 
 
 class CommandError(Exception):
@@ -27,6 +27,33 @@ def _enable_x64(precision: str = "float64"):
     import jax
 
     jax.config.update("jax_enable_x64", precision == "float64")
+    _enable_compilation_cache()
+
+
+def _enable_compilation_cache():
+    """JAX's persistent compilation cache, so a repeated command with the same topology does not
+    recompile: directory ``$NECKJAX_COMPILATION_CACHE`` ("off" disables it), by default
+    ``$XDG_CACHE_HOME/neckjax/xla`` (``~/.cache/neckjax/xla``). Takes effect before the first compile."""
+    import os
+
+    import jax
+
+    d = os.environ.get("NECKJAX_COMPILATION_CACHE", "")
+    if d.lower() in ("off", "0", "none", "false"):
+        return
+    if not d:
+        d = str(Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "neckjax" / "xla")
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # JAX does not store executables with host callbacks, and equinox's default runtime checks
+    # (diffrax's checks of ts and dt0) are host callbacks. With EQX_ON_ERROR=nan they become NaNs,
+    # which the commands report as failed runs; the inputs they check are validated before that.
+    # The variable is read when equinox is imported (``neckjax`` imports it), hence both lines.
+    if os.environ.setdefault("EQX_ON_ERROR", "nan") == "nan":
+        import equinox._errors
+
+        if getattr(equinox._errors, "EQX_ON_ERROR", None) == "raise":
+            equinox._errors.EQX_ON_ERROR = "nan"
 
 
 def _cmd_import_osim(args) -> int:
@@ -220,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return int(args.func(args) or 0)
     except (CommandError, *USER_ERRORS) as e:
