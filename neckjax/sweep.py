@@ -568,6 +568,7 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         raise ValueError("float64 sweeps need jax_enable_x64 (the command line enables it)")
     impulses = bool(spec.get("impulses", True))
     plan = make_plan(base, spec, log=log if writer else (lambda *a: None))
+    impulses = impulses and plan.meta.get("source") == "cohort"  # scenarios have no impact plane
     n = plan.n_impacts
     mesh = device_mesh(devices)
     n_dev = mesh.devices.size
