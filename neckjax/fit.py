@@ -139,6 +139,9 @@ def build_problem(kind: str, target_path, keys, scenario_path=None, params=None,
         T.check_keys(kind, keys, model, target)
         loss = lambda m: T.material_loss(m, target, smooth)  # noqa: E731
         describe = f"{len(target.specimens)} force-displacement curves of {len(set(target.elements))} elements"
+        if target.skipped:
+            describe += (f"; {len(target.skipped)} specimen(s) spanning two levels left out "
+                         f"({', '.join(target.skipped)})")
     elif kind == "rate":
         target = T.read_rate_target(target_path, model)
         T.check_keys(kind, keys, model, target)
@@ -238,8 +241,16 @@ def _optimizer(settings: FitSettings):
     import optax
 
     if settings.optimizer == "lbfgs":
-        return optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=20))
+        return optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=20, initial_guess_strategy="one"))
     return optax.adam(settings.learning_rate)
+
+
+def _strong(tree):
+    """Drop weak types from a state pytree, so that step(state) -> state keeps one compiled signature."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jnp.asarray(x).dtype), tree)
 
 
 def make_step(problem: Problem, settings: FitSettings):
@@ -256,14 +267,15 @@ def make_step(problem: Problem, settings: FitSettings):
         def step(z, state):
             value, grad = vg(z, state=state)
             updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=f)
-            return optax.apply_updates(z, updates), state, value, grad
+            return optax.apply_updates(z, updates), _strong(state), value, grad
     else:
         def step(z, state):
             value, grad = jax.value_and_grad(f)(z)
             updates, state = opt.update(grad, state, z)
-            return optax.apply_updates(z, updates), state, value, grad
+            return optax.apply_updates(z, updates), _strong(state), value, grad
 
-    return eqx.filter_jit(step), opt, eqx.filter_jit(jax.value_and_grad(f))
+    init = lambda z: _strong(opt.init(z))  # noqa: E731
+    return eqx.filter_jit(step), init, eqx.filter_jit(jax.value_and_grad(f))
 
 
 def start_points(n_keys: int, settings: FitSettings):
@@ -323,17 +335,17 @@ def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None,
     import jax.numpy as jnp
     import numpy as np
 
-    step, opt, value_and_grad = make_step(problem, settings)
+    step, init, value_and_grad = make_step(problem, settings)
     starts = start_points(len(problem.keys), settings)
     dtype = problem.base.ligaments.area.dtype
     history: list[dict] = []
     ck = None
     if resume and ckdir is not None and (ckdir / "progress.json").is_file():
-        ck, history = _load_checkpoint(ckdir, opt.init(jnp.asarray(starts[0], dtype)))
+        ck, history = _load_checkpoint(ckdir, init(jnp.asarray(starts[0], dtype)))
         log(f"resuming at start {ck['start'] + 1}, step {ck['step']} ({len(history)} steps done)")
     if ck is None:
         z0 = jnp.asarray(starts[0], dtype)
-        ck = dict(start=0, step=0, z=z0, state=opt.init(z0), best_z=np.asarray(z0), best_loss=float("inf"),
+        ck = dict(start=0, step=0, z=z0, state=init(z0), best_z=np.asarray(z0), best_loss=float("inf"),
                   best_start=0, done=False, elapsed_s=0.0)
     t_run = time.perf_counter() - ck["elapsed_s"]
     while not ck["done"]:
@@ -355,7 +367,7 @@ def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None,
         if finished:
             if s + 1 < len(starts):
                 z1 = jnp.asarray(starts[s + 1], dtype)
-                ck.update(start=s + 1, step=0, z=z1, state=opt.init(z1))
+                ck.update(start=s + 1, step=0, z=z1, state=init(z1))
             else:
                 ck["done"] = True
         else:

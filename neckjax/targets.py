@@ -11,7 +11,7 @@ Four kinds (README, "Fitting"):
   d_toe_mm, F_D_N, C5_N_per_mm, d_lin_mm``), each curve sampled over its toe and linear regions
   and compared with that group's element at every lower joint (T1C7 ... C3C2).
 - ``rate``: a table of loading rate vs relative force, columns ``rate_mm_s, reference_rate_mm_s,
-  ratio`` (optional ``joint``: the elements of that joint; default all), fitted as the rate factor
+  ratio`` (optional ``elements``: a joint, a ligament group or one element; default all), fitted as the rate factor
   of eq. 4, f_V(v) / f_V(v_ref), each row against every selected element's m_rate.
 - ``fsu``: functional spinal units (Supplementary C): columns ``unit, coordinate, rotation_deg,
   moment_Nm``; a unit is a joint (``C5C4``) or ``C2C0`` (C2 to the skull), with only its
@@ -103,6 +103,7 @@ class MaterialTarget:
     force: np.ndarray  # (n_specimens, n_max), N, padded
     mask: np.ndarray  # (n_specimens, n_max), 1 where data
     source: str
+    skipped: tuple[str, ...] = ()  # specimens spanning more than one level (no single element)
 
 
 _LEVEL = re.compile(r"^(?P<donor>[^_]+)(?:_(?P<side>[AB]))?_(?P<level>C\d-(?:C\d|T1))(?:_\(x\))?$")
@@ -140,6 +141,7 @@ def read_material_target(path: str | Path, model: Model, include_excluded: bool 
     path = Path(path)
     names = model.topology.ligament_names
     curves = []  # (specimen, element, d_mm, F_N, where)
+    skipped = []
     if path.is_dir():
         groups = [g for g in MATTUCCI_GROUPS if (path / g).is_dir()]
         if not groups and path.name in MATTUCCI_GROUPS:
@@ -153,6 +155,9 @@ def read_material_target(path: str | Path, model: Model, include_excluded: bool 
                 if not m:
                     raise ValueError(f"{f}: file name is not <donor>[_<A|B>]_<level>.csv")
                 if f.stem.endswith("(x)") and not include_excluded:
+                    continue
+                if not _single_level(m["level"]):
+                    skipped.append(f"{g}/{f.stem}")
                     continue
                 a = _read_two_columns(f)
                 curves.append((f"{g}/{f.stem}", _mattucci_element(g, m["level"], m["side"]), a[:, 0], a[:, 1], f))
@@ -181,7 +186,15 @@ def read_material_target(path: str | Path, model: Model, include_excluded: bool 
         D[k, :len(c[2])] = c[2] * 1e-3
         F[k, :len(c[3])] = c[3]
         M[k, :len(c[2])] = 1.0
-    return MaterialTarget(tuple(c[0] for c in curves), tuple(c[1] for c in curves), D, F, M, str(path))
+    return MaterialTarget(tuple(c[0] for c in curves), tuple(c[1] for c in curves), D, F, M, str(path),
+                          tuple(skipped))
+
+
+def _single_level(level: str) -> bool:
+    """``C2-C3`` spans one joint; ``C3-C5`` two (its curve is no single element's)."""
+    order = ["C1", "C2", "C3", "C4", "C5", "C6", "C7", "T1"]
+    up, low = level.split("-")
+    return order.index(low) - order.index(up) == 1
 
 
 def _columns(path: Path) -> list[str]:
@@ -257,15 +270,21 @@ def read_rate_target(path: str | Path, model: Model) -> RateTarget:
     path = Path(path)
     df = _read_csv(path, ("rate_mm_s", "reference_rate_mm_s", "ratio"))
     _finite_numeric(df, ("rate_mm_s", "reference_rate_mm_s", "ratio"), path)
-    names = model.topology.ligament_names
+    names = np.array(model.topology.ligament_names)
     joints = np.array([ligament_joint(n) for n in names])
+    groups = np.array(model.topology.ligament_groups)
     E = np.ones((len(df), len(names)))
-    if "joint" in df.columns:
-        for i, j in enumerate(df["joint"].fillna("").astype(str)):
-            if j:
-                if j not in set(joints):
-                    raise ValueError(f"{path}: row {i + 1}: unknown joint {j!r}; joints: {', '.join(dict.fromkeys(joints))}")
-                E[i] = joints == j
+    if "elements" in df.columns:
+        for i, j in enumerate(df["elements"].fillna("").astype(str)):
+            if not j:
+                continue
+            for pool in (joints, groups, names):
+                if j in set(pool):
+                    E[i] = pool == j
+                    break
+            else:
+                raise ValueError(f"{path}: row {i + 1}: elements {j!r} is no joint, ligament group or element "
+                                 "of the model")
     for i, r in df.iterrows():
         if r["rate_mm_s"] <= 0 or r["reference_rate_mm_s"] <= 0 or r["ratio"] <= 0:
             raise ValueError(f"{path}: row {i + 1}: rates and ratio must be positive")
