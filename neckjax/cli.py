@@ -151,7 +151,12 @@ def _cmd_simulate(args) -> int:
     specs, is_list = read_scenarios(args.scenario)
     model = load_model(args.params)
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    results = run_scenarios(model, specs, str(args.scenario), log=log)
+    if args.variant == "mortensen6":  # the .osim's 6-DOF coupled model (neckjax.coupled)
+        from .coupled import run_coupled_scenarios
+
+        results = run_coupled_scenarios(args.params, specs, str(args.scenario), log=log)
+    else:
+        results = run_scenarios(model, specs, str(args.scenario), log=log)
     out = Path(args.out)
     if not is_list:
         write_csv_atomic(results[0][1], out / "trajectory.csv")
@@ -222,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true", help="no progress messages")
+    s.add_argument("--variant", choices=("kuo20", "mortensen6"), default="kuo20",
+                   help="the paper's 20-DOF model (default) or the .osim's 6-DOF coupled model (README)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("study", help="the paper's study: 40 mild + 20 football impacts, impulses, figures",

@@ -185,9 +185,10 @@ def _group_of(name):
 
 
 def simulate_twin(spec: dict, osim_path=DEFAULT_OSIM, bodies_csv=PARAMS_DIR / "bodies.csv",
-                  accuracy: float = 1e-9, coordinate_names=None, exported: bool = False):
+                  accuracy: float = 1e-9, coordinate_names=None, exported: bool = False,
+                  keep_couplers: bool = False, locked: tuple[str, ...] = LOCKED_20DOF):
     """Run a neckjax scenario dict in the OpenSim twin (``exported``: in an exported model file,
-    ``osim_path``, as it is).
+    ``osim_path``, as it is; ``keep_couplers=True, locked=()``: the .osim's own coupled model).
 
     Returns ``(ts, q, u)`` at the scenario's output times (``t_end``, ``output_dt``), and the
     wall time of the integration alone.
@@ -198,7 +199,7 @@ def simulate_twin(spec: dict, osim_path=DEFAULT_OSIM, bodies_csv=PARAMS_DIR / "b
     if exported:
         m = osim.Model(str(osim_path))
     else:
-        m, _ = build_twin(osim_path, bodies_csv)
+        m, _ = build_twin(osim_path, bodies_csv, locked=locked, keep_couplers=keep_couplers)
     names = coordinate_names or free_coordinates(m)
     apply_scenario(m, spec, names, exported=exported)
     s = m.initSystem()
