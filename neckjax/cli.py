@@ -170,6 +170,25 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def parse_scale(text: str) -> dict:
+    """``--scale``: a JSON object ``{"KEY": factor}`` (inline, or a file's path; a fitted.json's
+    ``loss`` entry is ignored). Keys are checked when applied."""
+    import json
+
+    p = Path(text)
+    try:
+        data = json.loads(p.read_text() if p.is_file() else text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CommandError(f"--scale: neither a JSON object nor a JSON file ({e})") from None
+    if not isinstance(data, dict):
+        raise CommandError('--scale must be a JSON object like {"m_rate": 0.5}')
+    data.pop("loss", None)
+    for k, v in data.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            raise CommandError(f"--scale: factor of {k!r} must be a positive number, got {v!r}")
+    return data
+
+
 def _cmd_study(args) -> int:
     _enable_x64(args.precision)
     import time
@@ -185,6 +204,10 @@ def _cmd_study(args) -> int:
     if cohort.metadata.get("synthetic"):
         log(f"cohort {cohort.metadata.get('name')!r} is SYNTHETIC (generated, not measured); reports say so")
     model = load_model(args.params)
+    if args.scale:
+        from .model import scale_model
+
+        model = scale_model(model, parse_scale(args.scale))
     opts = Options(muscles=args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e)
     try:
         results = run_study(model, cohort, opts, strength_reference=args.strength_reference, log=log)
@@ -242,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log-base", choices=("e", "10"), default="e", help="base of the ligament rate law's log")
     s.add_argument("--strength-reference", choices=("paper", "model"), default="paper",
                    help="scale muscle strength against the paper's baseline (69.3 N, 28.6 N) or this model's")
+    s.add_argument("--scale", default=None, help='factors on the base model before the subjects are made, as the '
+                                                 'scenario "scale": JSON (e.g. \'{"m_rate": 0.07}\') or a file '
+                                                 '(a fit\'s fitted.json)')
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_study)

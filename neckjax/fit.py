@@ -101,7 +101,7 @@ def objective(problem: Problem, settings: FitSettings):
 
 
 def build_problem(kind: str, target_path, keys, scenario_path=None, params=None, include_excluded=False,
-                  log=print) -> Problem:
+                  log=print, ratio_column: str = "ratio") -> Problem:
     """Read and validate every input (before anything is written); returns the problem."""
     import jax.numpy as jnp
     import numpy as np
@@ -143,7 +143,7 @@ def build_problem(kind: str, target_path, keys, scenario_path=None, params=None,
             describe += (f"; {len(target.skipped)} specimen(s) spanning two levels left out "
                          f"({', '.join(target.skipped)})")
     elif kind == "rate":
-        target = T.read_rate_target(target_path, model)
+        target = T.read_rate_target(target_path, model, ratio_column)
         T.check_keys(kind, keys, model, target)
         loss = lambda m: T.rate_loss(m, target, options.log_base, smooth)  # noqa: E731
         describe = f"{len(target.ratio)} rate ratios (log base {'e' if options.log_base == math.e else '10'})"
@@ -403,6 +403,16 @@ def _sha256(path: Path) -> str | dict:
     return "missing"
 
 
+def _display_path(p) -> str:
+    """A path as given, or relative to the repository when inside it (no machine paths in reports)."""
+    from .io import PARAMS_DIR
+
+    try:
+        return str(Path(p).resolve().relative_to(PARAMS_DIR.parent))
+    except ValueError:
+        return str(p)
+
+
 def provenance(problem: Problem, settings: FitSettings, argv, params=None) -> dict:
     import platform
     from datetime import datetime, timezone
@@ -422,8 +432,8 @@ def provenance(problem: Problem, settings: FitSettings, argv, params=None) -> di
         "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},
-        "inputs": {k: {"path": v, "sha256": _sha256(Path(v))} for k, v in problem.inputs.items()},
-        "params": {"path": str(pdir), "sha256": _sha256(pdir)},
+        "inputs": {k: {"path": _display_path(v), "sha256": _sha256(Path(v))} for k, v in problem.inputs.items()},
+        "params": {"path": _display_path(pdir), "sha256": _sha256(pdir)},
         "kind": problem.kind, "keys": list(problem.keys), "settings": dataclasses.asdict(settings),
         "versions": vers,
     }
@@ -611,6 +621,8 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--include-excluded", action="store_true",
                    help="material: also the curves marked (x), which Mattucci & Cronin excluded")
+    s.add_argument("--ratio-column", default="ratio",
+                   help="rate: the column to fit (e.g. ratio_q1, ratio_q3); rows without a value are left out")
     s.add_argument("--note", default="", help="a line on the data for the report (e.g. that they are synthetic)")
     s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
     s.add_argument("--quiet", action="store_true")
@@ -650,7 +662,7 @@ def run(args) -> int:
                 raise CommandError(f"{rec['path']}: the {name} changed since the fit started; start a new fit")
         a = cfg["args"]
         problem = build_problem(a["kind"], a["target"], a["keys"], a["scenario"], a["params"],
-                                a["include_excluded"], log)
+                                a["include_excluded"], log, a["ratio_column"])
         settings = FitSettings(**cfg["settings"])
         note, argv = a["note"], cfg["argv"]
     else:
@@ -666,7 +678,8 @@ def run(args) -> int:
                                lower=args.bounds[0], upper=args.bounds[1], learning_rate=args.learning_rate,
                                seed=args.seed)
         keys = args.keys.split(",")
-        problem = build_problem(kind, args.target, keys, args.scenario, args.params, args.include_excluded, log)
+        problem = build_problem(kind, args.target, keys, args.scenario, args.params, args.include_excluded, log,
+                                args.ratio_column)
         from . import targets as T
 
         note = args.note
@@ -676,7 +689,8 @@ def run(args) -> int:
         cfg = {"args": {"kind": kind, "target": str(args.target), "keys": list(problem.keys),
                         "scenario": str(args.scenario) if args.scenario else None,
                         "params": str(args.params) if args.params else None,
-                        "include_excluded": args.include_excluded, "note": note},
+                        "include_excluded": args.include_excluded, "note": note,
+                        "ratio_column": args.ratio_column},
                "settings": dataclasses.asdict(settings), "argv": argv,
                "inputs": {k: {"path": v, "sha256": _sha256(Path(v))} for k, v in problem.inputs.items()}}
         from .io import write_text_atomic

@@ -266,9 +266,14 @@ class RateTarget:
     source: str
 
 
-def read_rate_target(path: str | Path, model: Model) -> RateTarget:
+def read_rate_target(path: str | Path, model: Model, ratio_column: str = "ratio") -> RateTarget:
+    """``ratio_column``: the column fitted (e.g. a quartile column); rows where it is empty are left out."""
     path = Path(path)
-    df = _read_csv(path, ("rate_mm_s", "reference_rate_mm_s", "ratio"))
+    df = _read_csv(path, ("rate_mm_s", "reference_rate_mm_s", ratio_column))
+    if ratio_column != "ratio":
+        df = df[df[ratio_column].notna()].reset_index(drop=True).assign(ratio=lambda d: d[ratio_column])
+        if df.empty:
+            raise ValueError(f"{path}: column {ratio_column!r} has no values")
     _finite_numeric(df, ("rate_mm_s", "reference_rate_mm_s", "ratio"), path)
     names = np.array(model.topology.ligament_names)
     joints = np.array([ligament_joint(n) for n in names])
