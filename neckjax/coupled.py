@@ -103,7 +103,7 @@ def build_coupled_scenario(cm: CoupledModel, spec: dict, where: str = "scenario"
     from .io import build_scenario
 
     for key in list(spec.get("initial", {})) + list(spec.get("locked", [])):
-        base = key[:-6] if key.endswith("_speed") else key
+        base = key.removesuffix("_speed")
         if base in cm.model.topology.coordinate_names and base not in cm.independent:
             raise ValueError(f"{where}: {base!r} is a coupled coordinate of the mortensen6 variant; "
                              f"set its independent coordinate ({', '.join(cm.independent)})")

@@ -324,8 +324,8 @@ def export_osim(model, out, osim_path=None, muscles: str = "rigid", bushings: bo
                 copied.append(name)
     write_text_atomic(text, out)
     t = model.topology
-    return dict(coordinates=len(t.coordinate_names), bodies=len(t.body_names), muscles=len(t.muscle_names),
-                ligaments=len(t.ligament_names), bushings=len(t.bushing_names), meshes_copied=copied)
+    return {"coordinates": len(t.coordinate_names), "bodies": len(t.body_names), "muscles": len(t.muscle_names),
+            "ligaments": len(t.ligament_names), "bushings": len(t.bushing_names), "meshes_copied": copied}
 
 
 # --- command line -----------------------------------------------------------------------------

@@ -26,11 +26,11 @@ from jaxtyping import Array, Float
 from . import dynamics
 from . import forces as F
 from . import kinematics as K
+from . import torso as torso_lib
 from .forces import muscle as muscle_law
 from .forces.ligament import ligament_force
 from .model import Model
 from .spatial import safe_norm
-from . import torso as torso_lib
 from .torso import TorsoMotion, base_motion
 
 MUSCLE_MODES = ("none", "rigid", "compliant")

@@ -21,20 +21,18 @@ from neckjax.io import build_scenario
 from neckjax.model import scale_model
 from neckjax.simulate import simulate
 
-CASE = "passive_posterior_ligaments"
+CASES = ("passive_posterior_ligaments", "rigid_posterior_ligaments")  # the first is exported afresh below
 LENGTH_TOL = 1e-12  # m: the same straight lines between the same points (observed ~1e-16)
-TRAJ_TOL = 1e-4  # rad, every coordinate and output sample (observed ~2e-7)
+TRAJ_TOL = 1e-4  # rad, every coordinate and output sample (observed ~4e-7)
 
 
-@pytest.fixture(scope="module")
-def case(model):
-    spec = json.loads((DATA / "export" / f"{CASE}.json").read_text())
+def _case(model, name):
+    spec = json.loads((DATA / "export" / f"{name}.json").read_text())
     sc, opt, scale = build_scenario(model, spec)
-    return spec, sc, opt, scale_model(model, scale), np.load(DATA / "export" / f"{CASE}.npz")
+    return spec, sc, opt, scale_model(model, scale), np.load(DATA / "export" / f"{name}.npz")
 
 
-@pytest.fixture(scope="module")
-def neckjax_trajectory(case):
+def _trajectory(case):
     _, sc, opt, scaled, _ = case
     assert not opt.ligament_rate and opt.ligaments  # ligaments on, quasi-static (m_rate = 0)
     traj = simulate(scaled, sc, dataclasses.replace(opt, rtol=1e-8, atol=1e-10))
@@ -42,8 +40,19 @@ def neckjax_trajectory(case):
     return np.asarray(traj.q)
 
 
+@pytest.fixture(scope="module", params=CASES)
+def case(model, request):
+    return request.param, _case(model, request.param)
+
+
+@pytest.fixture(scope="module")
+def passive_case(model):
+    c = _case(model, CASES[0])
+    return c, _trajectory(c)
+
+
 def test_reference_lengths_equal_neckjax(case):
-    _, _, _, scaled, ref = case
+    _, (_, _, _, scaled, ref) = case
     assert tuple(ref["coordinates"]) == scaled.topology.coordinate_names
     lig = np.asarray(jax.vmap(lambda q: K.ligament_lengths(scaled, q))(ref["poses"]))
     mus = np.asarray(jax.vmap(lambda q: K.muscle_lengths(scaled, q))(ref["poses"]))
@@ -54,22 +63,26 @@ def test_reference_lengths_equal_neckjax(case):
     assert np.ptp(lig, axis=0).max() > 1e-3  # the poses really move the ligaments
 
 
-def test_reference_trajectory_equals_neckjax(case, neckjax_trajectory):
-    ref = case[4]
-    err = np.abs(neckjax_trajectory - ref["q"]).max()
-    print(f"{CASE}: max |q - q_opensim(exported)| = {err:.2e} rad (motion range {np.ptp(ref['q'], axis=0).max():.2f})")
+def test_reference_trajectory_equals_neckjax(case, passive_case):
+    name, c = case
+    q = passive_case[1] if name == CASES[0] else _trajectory(c)
+    ref = c[4]
+    err = np.abs(q - ref["q"]).max()
+    print(f"{name}: max |q - q_opensim(exported)| = {err:.2e} rad (motion range {np.ptp(ref['q'], axis=0).max():.2f})")
     assert err < TRAJ_TOL
     assert np.ptp(ref["q"], axis=0).max() > 0.1
 
 
 @pytest.mark.opensim
-def test_exported_file_loads_and_agrees(tmp_path, case, neckjax_trajectory):
-    """Export afresh, load in OpenSim with its log captured: no warnings, same lengths, same run."""
+def test_exported_file_loads_and_agrees(tmp_path, passive_case):
+    """Export afresh, load in OpenSim with its log captured: no warnings, same lengths, same
+    muscle parameters, same run."""
     osim = pytest.importorskip("opensim")
     from neckjax import twin
     from neckjax.export_osim import RATE_NOTE
+    from neckjax.forces.muscle import PASSIVE_STRAIN, TENDON_STRAIN
 
-    spec, _, _, scaled, _ = case
+    (spec, _, _, scaled, _), neckjax_trajectory = passive_case
     out = tmp_path / "sub" / "neck.osim"
     assert main(["export-osim", "--out", str(out), "--scale", json.dumps(spec["scale"])]) == 0
     text = out.read_text()
@@ -87,6 +100,16 @@ def test_exported_file_loads_and_agrees(tmp_path, case, neckjax_trajectory):
     assert sink.getString() == "", sink.getString()
     t = scaled.topology
     assert twin.free_coordinates(m) == list(t.coordinate_names)
+    M = {k: np.asarray(getattr(scaled.muscles, k)) for k in ("max_isometric_force", "optimal_fiber_length",
+                                                              "tendon_slack_length", "pennation_angle_at_optimal")}
+    for k, name in enumerate(t.muscle_names):
+        mu = osim.DeGrooteFregly2016Muscle.safeDownCast(m.getMuscles().get(name))
+        got = (mu.get_max_isometric_force(), mu.get_optimal_fiber_length(), mu.get_tendon_slack_length(),
+               mu.get_pennation_angle_at_optimal())
+        np.testing.assert_allclose(got, [M[c][k] for c in M], rtol=1e-15)
+        assert (mu.get_max_contraction_velocity(), mu.get_passive_fiber_strain_at_one_norm_force(),
+                mu.get_tendon_strain_at_one_norm_force()) == (10.0, PASSIVE_STRAIN, TENDON_STRAIN)
+        assert mu.get_ignore_tendon_compliance() and mu.get_ignore_activation_dynamics()
     poses = np.random.default_rng(1).uniform(-0.3, 0.3, (10, t.n_dof))
     fs = m.getForceSet()
     for q in poses:

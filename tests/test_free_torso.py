@@ -95,3 +95,20 @@ def test_torso_orientation_conversions():
     x, v = T.free_coordinates(T.free_initial_state(x0, v0))
     np.testing.assert_allclose(np.asarray(x), np.asarray(x0), rtol=0, atol=1e-14)
     np.testing.assert_allclose(np.asarray(v), np.asarray(v0), rtol=0, atol=1e-13)
+
+
+def test_free_torso_stages_gradients_equal_finite_differences():
+    """Quaternion kinematics and the torso wrench sum, fwd and rev against finite differences."""
+    import jax.numpy as jnp
+    from jax.test_util import check_grads
+
+    from neckjax import torso as T
+
+    rng = np.random.default_rng(6)
+    state = T.free_initial_state(jnp.asarray(rng.normal(size=6) * 0.3), jnp.asarray(rng.normal(size=6)))
+    check_grads(lambda s, a: T.free_derivative(s, a), (state, jnp.asarray(rng.normal(size=6))), order=1,
+                modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)
+    check_grads(lambda s: jnp.concatenate([c for c in T.free_coordinates(s)]), (state,), order=1,
+                modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)
+    check_grads(T.base_wrench, (jnp.asarray(rng.normal(size=(9, 3))), jnp.asarray(rng.normal(size=(9, 6)))),
+                order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)

@@ -114,7 +114,7 @@ def test_base_motion_equals_finite_differences():
         return np.concatenate([[W[2, 1], W[0, 2], W[1, 0]], R.T @ (p1 - p0) / (2 * h)])
 
     for s in (0.03, 0.1, 0.2):  # inside two segments, and after the last sample
-        R, v, a = base_motion(motion, s)
+        _, v, a = base_motion(motion, s)
         np.testing.assert_allclose(np.asarray(v), body_velocity(s), rtol=0, atol=1e-8)
         h = 1e-4
         a_fd = (body_velocity(s + h) - body_velocity(s - h)) / (2 * h)
@@ -146,7 +146,7 @@ def test_channels_integrate_accelerations_and_interpolate_displacements():
     np.testing.assert_allclose(np.asarray(ev[0][:, 3:]), spl(fine), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(ev[2][:, 3:]), spl(fine, 2), rtol=0, atol=1e-8)
     # outside the samples: constant rate, no acceleration
-    x, v, a = channels(m, 0.2)
+    x, _, a = channels(m, 0.2)
     np.testing.assert_allclose(np.asarray(a), 0.0)
     np.testing.assert_allclose(np.asarray(x), np.asarray(m.x[-1] + m.v[-1] * 0.1), rtol=1e-14)
 
@@ -163,3 +163,21 @@ def test_channels_integrate_accelerations_and_interpolate_displacements():
 def test_bad_torso_fields_are_rejected(model, torso, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         build_scenario(model, {"torso": torso})
+
+
+def test_base_motion_gradients_equal_finite_differences():
+    """d (R, v, a) / d (knot values, rates, accelerations, point) of the torso motion, fwd and rev."""
+    from jax.test_util import check_grads
+
+    rng = np.random.default_rng(5)
+    motion = build_torso_motion({"t": [0.0, 0.04, 0.1], "acceleration": (rng.normal(size=(3, 3)) * 30).tolist(),
+                                 "angular_acceleration": (rng.normal(size=(3, 3)) * 10).tolist(),
+                                 "angular_velocity": [0.3, -0.1, 0.2], "point": [0.0, 0.3, 0.01]})
+
+    def f(x, v, a, point):
+        m = eqx.tree_at(lambda mm: (mm.x, mm.v, mm.a, mm.point), motion, (x, v, a, point))
+        R, vb, ab = base_motion(m, 0.07)
+        return jnp.concatenate([R.ravel(), vb, ab])
+
+    check_grads(f, (motion.x, motion.v, motion.a, motion.point), order=1, modes=("fwd", "rev"), eps=1e-6,
+                atol=1e-6, rtol=1e-6)
