@@ -217,19 +217,32 @@ def recovery_files(tmp_path_factory):
     return d
 
 
+def fourth_order_difference(f, x, h):
+    """Central differences of order h^4 along each axis: (-f(x+2h) + 8f(x+h) - 8f(x-h) + f(x-2h)) / 12h."""
+    out = []
+    for e in np.eye(len(x)):
+        fp2, fp1, fm1, fm2 = (float(f(x + c * h * e)) for c in (2, 1, -1, -2))
+        out.append((-fp2 + 8 * fp1 - 8 * fm1 + fm2) / (12 * h))
+    return np.array(out)
+
+
 def test_kinematics_gradient_equals_central_differences(recovery_files):
     """The fitter's gradient (reverse mode through the 300 ms solve) against central differences
-    of the same loss, float64: within 1e-5 relative."""
+    of the same loss, float64: within 1e-5 relative. C1-smooth ligament law (the exact law's kinks
+    sit at the rest lengths, where the neutral posture puts every element, and make the
+    derivative of the discrete solution ill-defined) and a tight tolerance, so that the
+    differences are not drowned by the adaptive solver's noise (~rtol / h)."""
     d = recovery_files
+    spec = json.loads((d / "scenario.json").read_text())
+    spec["model"]["smooth_ligaments"] = True
+    spec["solver"] = {"rtol": 1e-10, "atol": 1e-12, "max_steps": 100000}
+    (d / "scenario_smooth.json").write_text(json.dumps(spec))
     pr = build_problem("kinematics", d / "measured" / "trajectory.csv", ["m_rate", "E_lin:AF", "F0:SCM"],
-                       d / "scenario.json", log=_quiet)
-    st = FitSettings()
-    f = objective(pr, st)
+                       d / "scenario_smooth.json", log=_quiet)
+    f = objective(pr, FitSettings())
     z0 = jnp.array([0.05, -0.05, 0.02])
     g = np.asarray(jax.jit(jax.grad(f))(z0))
-    fj = jax.jit(f)
-    h = 1e-3
-    fd = np.array([(float(fj(z0 + h * e)) - float(fj(z0 - h * e))) / (2 * h) for e in np.eye(3)])
+    fd = fourth_order_difference(jax.jit(f), z0, 1e-3)
     np.testing.assert_allclose(g, fd, rtol=1e-5)
 
 
