@@ -1,0 +1,345 @@
+"""Sweep benchmarks: throughput vs batch size, float32 vs float64, and the study against OpenSim.
+
+    python benchmarks/bench_sweep.py curve [--sizes 1 2 4 ...] [--t-end 0.1]
+    python benchmarks/bench_sweep.py precision [--n 8]
+    python benchmarks/bench_sweep.py opensim [--n 40] [--procs 2]
+    python benchmarks/bench_sweep.py commands          # first and cached CLI calls, process start to files
+
+Impacts are the study's (embedded synthetic cohort, subject models, activation sets and loads;
+rigid tendons, 80 rate-dependent ligaments; :func:`neckjax.sweep.make_plan`). Results go to
+``benchmarks/results/bench_sweep_<part>.json`` with the machine, the date and ``uptime`` load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+OUT = Path(__file__).resolve().parent / "results"
+REPO = Path(__file__).resolve().parent.parent
+
+
+def machine():
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()], "python": platform.python_version()}
+
+
+def load():
+    try:
+        return Path("/proc/loadavg").read_text().split()[:3]
+    except OSError:
+        return None
+
+
+def save(part, res):
+    res.update(date=datetime.now(timezone.utc).isoformat(timespec="seconds"), load_after=load())
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"bench_sweep_{part}.json"
+    path.write_text(json.dumps(res, indent=1) + "\n")
+    print(f"wrote {path}")
+
+
+def study_spec(t_end, conditions=None, subjects=None):
+    spec = {"cohort": "default", "t_end": t_end, "impulses": False}
+    if conditions:
+        spec["conditions"] = conditions
+    if subjects:
+        spec["subjects"] = subjects
+    return spec
+
+
+def curve(a):
+    """Impacts per second of one vmapped batch (simulate_batch) vs its size, on one device."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import neckjax
+    from neckjax import sweep as W
+    from neckjax.simulate import simulate_batch
+
+    model = neckjax.load_model()
+    plan = W.make_plan(model, study_spec(a.t_end), log=print)
+    opt = plan.options
+    res = {"machine": machine(), "load_before": load(), "t_end_s": a.t_end, "precision": "float64",
+           "what": "simulate_batch (one vmapped solve) of the study's impacts, cycled; one device", "rows": []}
+    for n in a.sizes:
+        idx = [i % plan.n_impacts for i in range(n)]
+        m, s = W.chunk_inputs(plan, idx, jnp.float64)
+        t0 = time.perf_counter()
+        comp = simulate_batch.lower(m, s, opt, model_batched=True).compile()
+        tc = time.perf_counter() - t0
+        ma = comp.memory_analysis()
+        mem = (ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes) if ma else None
+        t0 = time.perf_counter()
+        traj = jax.block_until_ready(comp(m, s, opt, model_batched=True))
+        tr = time.perf_counter() - t0
+        row = {"batch": n, "compile_s": tc, "run_s": tr, "impacts_per_s": n / tr, "ms_per_impact": 1e3 * tr / n,
+               "bytes_per_impact": mem / n if mem else None, "steps_max": int(np.max(traj.num_steps)),
+               "steps_mean": float(np.mean(traj.num_steps)), "failed": int(np.sum(np.asarray(traj.result) != 0))}
+        res["rows"].append(row)
+        print(json.dumps(row), flush=True)
+        save(a.name or "curve", res)  # after every size, so that a cut-short run keeps what it measured
+
+
+def precision(a):
+    """float32 vs float64: trajectories, peaks and impulse shares of the same impacts."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import neckjax
+    from neckjax import sweep as W
+    from neckjax.simulate import simulate_batch
+
+    model = neckjax.load_model()
+    spec = {"cohort": "default", "subjects": ["SYN01", "SYN02"], "t_end": a.t_end}
+    plan = W.make_plan(model, spec, log=print)
+    idx = list(range(plan.n_impacts))[:a.n]
+    out = {}
+    lb = load()
+    for dt in (jnp.float64, jnp.float32):
+        m, s = W.chunk_inputs(plan, idx, dt)
+        t0 = time.perf_counter()
+        comp = simulate_batch.lower(m, s, plan.options, model_batched=True).compile()
+        tc = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        traj = jax.device_get(comp(m, s, plan.options, model_batched=True))
+        tr = time.perf_counter() - t0
+        summ = jax.device_get(jax.jit(lambda mm, ss, tt: W.summarise(mm, ss, tt, plan.options, True))(m, s, traj))
+        rows = W.rows_of_chunk(plan, idx, summ, True)
+        out[np.dtype(dt).name] = dict(traj=traj, rows=rows, compile_s=tc, run_s=tr)
+    a64, a32 = out["float64"], out["float32"]
+    q64, q32 = np.asarray(a64["traj"].q, float), np.asarray(a32["traj"].q, float)
+    u64, u32 = np.asarray(a64["traj"].u, float), np.asarray(a32["traj"].u, float)
+    ok = (np.asarray(a32["traj"].result) == 0)
+    res = {"machine": machine(), "load_before": lb, "t_end_s": a.t_end, "impacts": len(idx),
+           "float32_failed": int((~ok).sum()), "float32_output_dtype": str(np.asarray(a32["traj"].q).dtype),
+           "compile_s": {k: v["compile_s"] for k, v in out.items()}, "run_s": {k: v["run_s"] for k, v in out.items()},
+           "steps_mean": {k: float(np.mean(v["traj"].num_steps)) for k, v in out.items()},
+           "q_max_abs_err_rad": float(np.nanmax(np.abs(q32 - q64)[ok])) if ok.any() else None,
+           "q_range_rad": float(np.max(np.abs(q64))),
+           "u_max_abs_err_rad_s": float(np.nanmax(np.abs(u32 - u64)[ok])) if ok.any() else None,
+           "u_range_rad_s": float(np.max(np.abs(u64))), "per_output": {}}
+    cols = [c for c in a64["rows"][0] if c.startswith(("peak_", "share_"))]
+    for c in cols:
+        x64 = np.array([r[c] for r in a64["rows"]], float)
+        x32 = np.array([r[c] for r in a32["rows"]], float)
+        good = np.isfinite(x64) & np.isfinite(x32)
+        err = np.abs(x32 - x64)[good]
+        res["per_output"][c] = {"max_abs_err": float(err.max()) if err.size else None,
+                                "max_abs_value": float(np.abs(x64[good]).max()) if err.size else None,
+                                "max_rel_err": float((err / np.maximum(np.abs(x64[good]), 1e-300)).max())
+                                if err.size else None}
+    print(json.dumps(res, indent=1))
+    save("precision", res)
+
+
+def _twin_specs(n, t_end):
+    """The study's first n mild impacts as scenario dicts for the OpenSim twin (base model geometry;
+    quasi-static ligaments, which the twin has; rigid tendons)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import neckjax
+    from neckjax import study as S
+    from neckjax.cohort_io import default_cohort_dir, read_cohort
+
+    model = neckjax.load_model()
+    runs, _, _ = S.build_runs(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
+    runs = [r for r in runs if r.condition in S.MILD_CONDITIONS][:n]
+    t = model.topology
+    specs = []
+    for k, r in enumerate(runs):
+        specs.append({"name": f"{r.subject}_{r.condition}",
+                      "model": {"muscles": "rigid", "ligaments": True, "ligament_rate": False},
+                      "activation": {m: float(a) for m, a in zip(t.muscle_names, r.activation)},
+                      "locked": [c for c, f in zip(t.coordinate_names, r.free) if f == 0],
+                      "load": {"t": [float(x) for x in r.load_t], "force": np.asarray(r.load_force).tolist()},
+                      "t_end": t_end, "output_dt": 0.001})
+    return specs
+
+
+def _twin_one(spec):
+    from neckjax import twin
+
+    t0 = time.perf_counter()
+    twin.simulate_twin(spec, accuracy=1e-6)
+    return time.perf_counter() - t0
+
+
+def opensim(a):
+    """The study's 40 mild impacts in the OpenSim 4.6 twin: serially, then one process per core."""
+    import multiprocessing as mp
+
+    specs = _twin_specs(a.n, a.t_end)
+    res = {"machine": machine(), "load_before": load(), "impacts": len(specs), "t_end_s": a.t_end,
+           "accuracy": 1e-6, "integrator": "RungeKuttaMerson",
+           "what": "OpenSim twin (base geometry, quasi-static ligaments, rigid tendons) of the study's mild impacts"}
+    t0 = time.perf_counter()
+    walls = [_twin_one(s) for s in specs]
+    res["serial_s"] = time.perf_counter() - t0
+    res["serial_per_impact_s"] = [float(w) for w in walls]
+    print(f"serial: {res['serial_s']:.1f} s", flush=True)
+    res["load_between"] = load()
+    t0 = time.perf_counter()
+    with mp.get_context("spawn").Pool(a.procs) as pool:
+        pool.map(_twin_one, specs, chunksize=1)
+    res["parallel_s"] = time.perf_counter() - t0
+    res["parallel_processes"] = a.procs
+    print(f"{a.procs} processes: {res['parallel_s']:.1f} s", flush=True)
+    save("opensim", res)
+
+
+def _timed(cmd, env):
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode:
+        raise SystemExit(f"{cmd}: {r.stderr[-2000:]}")
+    return wall, r.stderr.strip().splitlines()[-6:]
+
+
+def commands(a):
+    """First call (empty compilation cache) and second call of the study and of a 40-impact sweep."""
+    import shutil
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="neckjax-bench-"))
+    res = {"load_before": load(), "python": sys.executable, "runs": []}
+    spec40 = {"cohort": "default", "conditions": ["extension_relaxed", "extension_cocontracted", "lateral_relaxed",
+                                                  "lateral_cocontracted"]}
+    (tmp / "spec40.json").write_text(json.dumps(spec40))
+    jobs = {"study (60 runs: 40 mild + 20 football, analysis, figures)":
+            [sys.executable, "-m", "neckjax", "study", "--out", str(tmp / "study"), "--quiet"],
+            "sweep of the study's 40 mild impacts (330 ms, peaks and impulse shares)":
+            [sys.executable, "-m", "neckjax", "sweep", str(tmp / "spec40.json"), "--out", str(tmp / "sweep40")]}
+    for name, cmd in jobs.items():
+        cache = tmp / f"cache-{len(res['runs'])}"
+        env = dict(os.environ, NECKJAX_COMPILATION_CACHE=str(cache))
+        if "sweep" in name:
+            env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+        first, log1 = _timed(cmd, env)
+        out_dir = Path(cmd[cmd.index("--out") + 1])
+        shutil.rmtree(out_dir)
+        second, log2 = _timed(cmd, env)
+        row = {"command": name, "first_call_s": first, "cached_call_s": second,
+               "cache_MiB": sum(f.stat().st_size for f in cache.rglob("*") if f.is_file()) / 2**20,
+               "log_first": log1, "log_second": log2}
+        res["runs"].append(row)
+        print(json.dumps(row), flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    save("commands", res)
+
+
+def resume(a):
+    """A sweep run whole, and the same sweep killed (SIGKILL) half-way and resumed: equal tables?"""
+    import shutil
+    import signal
+
+    import pandas as pd
+
+    import tempfile
+
+    out = Path(a.dir or tempfile.mkdtemp(prefix="neckjax-resume-"))
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    spec = {"cohort": "default", "t_end": a.t_end,
+            "scale": {"grid": {"m_rate": [0.5, 1.0, 2.0, 4.0], "E_lin": [0.7, 0.85, 1.0, 1.15, 1.3]}}}
+    (out / "spec.json").write_text(json.dumps(spec))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               NECKJAX_COMPILATION_CACHE=str(out / "cache"))
+    cmd = lambda d: [sys.executable, "-m", "neckjax", "sweep", str(out / "spec.json"), "--out", str(out / d)]  # noqa: E731
+    res = {"machine": machine(), "load_before": load(), "spec": spec}
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd("whole"), env=env, cwd=REPO, capture_output=True, text=True)
+    res["whole_s"] = time.perf_counter() - t0
+    res["whole_log"] = r.stderr.strip().splitlines()[:3] + r.stderr.strip().splitlines()[-2:]
+    assert r.returncode == 0, r.stderr[-3000:]
+    n = len(pd.read_csv(out / "whole" / "results.csv"))
+    res["impacts"] = n
+    print(f"whole: {n} impacts in {res['whole_s']:.0f} s", flush=True)
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd("killed"), env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True)
+    table = out / "killed" / "results.csv"
+    while p.poll() is None:
+        time.sleep(1.0)
+        if table.is_file() and len(pd.read_csv(table)) >= n // 2:
+            p.send_signal(signal.SIGKILL)
+            p.wait()
+            break
+    res["killed_after_s"] = time.perf_counter() - t0
+    res["rows_when_killed"] = len(pd.read_csv(table))
+    res["killed_returncode"] = p.returncode
+    print(f"killed after {res['killed_after_s']:.0f} s with {res['rows_when_killed']} rows", flush=True)
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd("killed"), env=env, cwd=REPO, capture_output=True, text=True)
+    res["resume_s"] = time.perf_counter() - t0
+    res["resume_log"] = r.stderr.strip().splitlines()[:3] + r.stderr.strip().splitlines()[-2:]
+    assert r.returncode == 0, r.stderr[-3000:]
+    a_ = (out / "whole" / "results.csv").read_bytes()
+    b_ = (out / "killed" / "results.csv").read_bytes()
+    res["tables_byte_equal"] = a_ == b_
+    whole = pd.read_csv(out / "whole" / "results.csv")
+    res["failed_impacts"] = int((whole["status"] != 0).sum())
+    res["steps_mean"] = float(whole["solver_steps"].mean())
+    res["timing_whole"] = pd.read_csv(out / "whole" / "timing.csv").to_dict("list")
+    print(f"resumed in {res['resume_s']:.0f} s; tables byte-equal: {res['tables_byte_equal']}", flush=True)
+    shutil.copy(out / "whole" / "results.csv", OUT / "sweep_resume_results.csv")
+    save("resume", res)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="part", required=True)
+    s = sub.add_parser("curve")
+    s.add_argument("--sizes", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64, 128])
+    s.add_argument("--t-end", type=float, default=0.1)
+    s.add_argument("--name", default=None)
+    s.set_defaults(func=curve)
+    s = sub.add_parser("precision")
+    s.add_argument("--n", type=int, default=8)
+    s.add_argument("--t-end", type=float, default=0.33)
+    s.set_defaults(func=precision)
+    s = sub.add_parser("opensim")
+    s.add_argument("--n", type=int, default=40)
+    s.add_argument("--procs", type=int, default=os.cpu_count())
+    s.add_argument("--t-end", type=float, default=0.33)
+    s.set_defaults(func=opensim)
+    s = sub.add_parser("commands")
+    s.set_defaults(func=commands)
+    s = sub.add_parser("resume")
+    s.add_argument("--dir", default=None, help="work directory (default: a new temporary one)")
+    s.add_argument("--t-end", type=float, default=0.1)
+    s.set_defaults(func=resume)
+    a = p.parse_args(argv)
+    a.func(a)
+
+
+if __name__ == "__main__":
+    main()
