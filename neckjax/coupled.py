@@ -18,6 +18,7 @@ tau_full the generalized forces of every element (neckjax's stages on the 24-DOF
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import diffrax
 import equinox as eqx
@@ -91,7 +92,7 @@ def load_coupled_model(params_dir=None, *, inertias: str = "table_s1", dtype=Non
     d = PARAMS_DIR if params_dir is None else params_dir
     tables = load_params(d, bodies="bodies" if inertias == "table_s1" else "bodies_osim")
     full = build_model(tables, locked=(), dtype=dtype)
-    P, independent = coupling_matrix(read_table(f"{d}/couplers.csv", COUPLER_SCHEMA), full.topology.coordinate_names)
+    P, independent = coupling_matrix(read_table(Path(d) / "couplers.csv", COUPLER_SCHEMA), full.topology.coordinate_names)
     if independent != INDEPENDENT:
         raise ValueError(f"couplers table: independent coordinates {independent}, expected {INDEPENDENT}")
     return CoupledModel(model=full, P=jnp.asarray(P, dtype=full.joints.axis.dtype), independent=independent)
@@ -107,7 +108,8 @@ def build_coupled_scenario(cm: CoupledModel, spec: dict, where: str = "scenario"
         if base in cm.model.topology.coordinate_names and base not in cm.independent:
             raise ValueError(f"{where}: {base!r} is a coupled coordinate of the mortensen6 variant; "
                              f"set its independent coordinate ({', '.join(cm.independent)})")
-    if spec.get("model", {}).get("torso", "fixed") != "fixed" or "torso" in spec:
+    m = spec.get("model", {})
+    if (isinstance(m, dict) and m.get("torso", "fixed") != "fixed") or "torso" in spec:
         raise ValueError(f"{where}: the mortensen6 variant has a fixed torso")
     sc, opt, scale = build_scenario(cm.model, spec, where)
     idx = np.asarray([cm.model.topology.coordinate_names.index(n) for n in cm.independent])
