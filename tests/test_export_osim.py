@@ -4,16 +4,19 @@ Reference (no OpenSim needed): tests/data/export/<case>.json, a scenario whose "
 applied before the export, and .npz, what OpenSim 4.6 computed on the exported file (ligament
 and muscle lengths at random poses; the trajectory, RungeKuttaMerson at accuracy 1e-9), written
 by tests/opensim/make_export_reference.py. The tests marked ``opensim`` export afresh and read the
-file back in OpenSim; they are skipped without the opensim extra.
+file back in OpenSim, both in processes of their own (tests/opensim/read_exported.py); they are
+skipped without the opensim extra.
 """
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import jax
 import numpy as np
 import pytest
-from conftest import DATA
+from conftest import DATA, REPO
 
 from neckjax import kinematics as K
 from neckjax.cli import main
@@ -73,54 +76,58 @@ def test_reference_trajectory_equals_neckjax(case, passive_case):
     assert np.ptp(ref["q"], axis=0).max() > 0.1
 
 
+def _run(*args):
+    """Run a command of this repository in its own process (OpenSim never shares the session)."""
+    r = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r
+
+
+def _read_exported(tmp_path, osim_file, poses, scenario=None):
+    np.save(tmp_path / "poses.npy", poses)
+    args = [str(REPO / "tests" / "opensim" / "read_exported.py"), str(osim_file), str(tmp_path / "poses.npy"),
+            str(tmp_path / "read.npz")]
+    if scenario is not None:
+        (tmp_path / "scenario.json").write_text(json.dumps(scenario))
+        args.append(str(tmp_path / "scenario.json"))
+    _run(*args)
+    return np.load(tmp_path / "read.npz")
+
+
+def _check_muscles(model, params):
+    from neckjax.forces.muscle import PASSIVE_STRAIN, TENDON_STRAIN
+
+    M = model.muscles
+    expected = np.stack([np.asarray(x) for x in (M.max_isometric_force, M.optimal_fiber_length,
+                                                 M.tendon_slack_length, M.pennation_angle_at_optimal)], -1)
+    np.testing.assert_allclose(params[:, :4], expected, rtol=1e-15)
+    np.testing.assert_array_equal(params[:, 4:], np.broadcast_to([10.0, PASSIVE_STRAIN, TENDON_STRAIN, 1.0, 1.0],
+                                                                  (len(expected), 5)))
+
+
 @pytest.mark.opensim
 def test_exported_file_loads_and_agrees(tmp_path, passive_case):
-    """Export afresh, load in OpenSim with its log captured: no warnings, same lengths, same
-    muscle parameters, same run."""
-    osim = pytest.importorskip("opensim")
-    from neckjax import twin
+    """Export afresh (the command), read it in OpenSim: no warnings, same lengths, same muscle
+    parameters, same run."""
+    pytest.importorskip("opensim")
     from neckjax.export_osim import RATE_NOTE
-    from neckjax.forces.muscle import PASSIVE_STRAIN, TENDON_STRAIN
 
     (spec, _, _, scaled, _), neckjax_trajectory = passive_case
     out = tmp_path / "sub" / "neck.osim"
-    assert main(["export-osim", "--out", str(out), "--scale", json.dumps(spec["scale"])]) == 0
+    _run("-m", "neckjax", "export-osim", "--out", str(out), "--scale", json.dumps(spec["scale"]))
     text = out.read_text()
     assert RATE_NOTE in text and text.count("<Ligament ") == 80 and text.count("<DeGrooteFregly2016Muscle ") == 72
     assert "<CoordinateCouplerConstraint" not in text
-    osim.Logger.setLevelString("warn")
-    sink = osim.StringLogSink()
-    osim.Logger.addSink(sink)
-    try:
-        m = osim.Model(str(out))
-        s = m.initSystem()
-    finally:
-        osim.Logger.removeSink(sink)
-        osim.Logger.setLevelString("error")
-    assert sink.getString() == "", sink.getString()
     t = scaled.topology
-    assert twin.free_coordinates(m) == list(t.coordinate_names)
-    M = {k: np.asarray(getattr(scaled.muscles, k)) for k in ("max_isometric_force", "optimal_fiber_length",
-                                                              "tendon_slack_length", "pennation_angle_at_optimal")}
-    for k, name in enumerate(t.muscle_names):
-        mu = osim.DeGrooteFregly2016Muscle.safeDownCast(m.getMuscles().get(name))
-        got = (mu.get_max_isometric_force(), mu.get_optimal_fiber_length(), mu.get_tendon_slack_length(),
-               mu.get_pennation_angle_at_optimal())
-        np.testing.assert_allclose(got, [M[c][k] for c in M], rtol=1e-15)
-        assert (mu.get_max_contraction_velocity(), mu.get_passive_fiber_strain_at_one_norm_force(),
-                mu.get_tendon_strain_at_one_norm_force()) == (10.0, PASSIVE_STRAIN, TENDON_STRAIN)
-        assert mu.get_ignore_tendon_compliance() and mu.get_ignore_activation_dynamics()
     poses = np.random.default_rng(1).uniform(-0.3, 0.3, (10, t.n_dof))
-    fs = m.getForceSet()
-    for q in poses:
-        twin.set_state(m, s, t.coordinate_names, q)
-        lo = np.array([osim.Ligament.safeDownCast(fs.get(n)).getLength(s) for n in t.ligament_names])
-        np.testing.assert_allclose(lo, np.asarray(K.ligament_lengths(scaled, q)), rtol=0, atol=LENGTH_TOL)
-    run = {k: v for k, v in spec.items() if k != "scale"}
-    run["t_end"] = 0.1  # shorter than the reference run: this one integrates in OpenSim each time
-    ts, q, _, _ = twin.simulate_twin(run, osim_path=out, exported=True, coordinate_names=list(t.coordinate_names))
-    n = ts.size
-    err = np.abs(neckjax_trajectory[:n] - q).max()
+    run = dict(spec, t_end=0.1)  # shorter than the reference run: this one integrates in OpenSim each time
+    got = _read_exported(tmp_path, out, poses, run)
+    assert str(got["log"]) == "", str(got["log"])
+    assert tuple(got["coordinates"]) == t.coordinate_names
+    lig = np.asarray(jax.vmap(lambda q: K.ligament_lengths(scaled, q))(poses))
+    np.testing.assert_allclose(got["ligament_length"], lig, rtol=0, atol=LENGTH_TOL)
+    _check_muscles(scaled, got["muscle_params"])
+    err = np.abs(neckjax_trajectory[:got["ts"].size] - got["q"]).max()
     print(f"fresh export, 100 ms: max |q - q_opensim| = {err:.2e} rad")
     assert err < TRAJ_TOL
 
@@ -144,28 +151,25 @@ def test_export_cli_help_needs_no_opensim():
 @pytest.mark.opensim
 def test_exported_subject_model_equals_neckjax(tmp_path, model):
     """A cohort subject (geometry and masses scaled): masses and lengths as neckjax's subject model."""
-    osim = pytest.importorskip("opensim")
-    from neckjax import twin
+    pytest.importorskip("opensim")
     from neckjax.cohort import subject_model
     from neckjax.cohort_io import default_cohort_dir, read_cohort
 
     cohort = read_cohort(default_cohort_dir())
     row = cohort.subjects.iloc[0]
     out = tmp_path / "subject.osim"
-    assert main(["export-osim", "--out", str(out), "--no-meshes", "--cohort", str(default_cohort_dir()),
-                 "--subject", str(row["subject"])]) == 0
+    _run("-m", "neckjax", "export-osim", "--out", str(out), "--no-meshes", "--cohort", str(default_cohort_dir()),
+         "--subject", str(row["subject"]))
     sub = subject_model(model, float(row["mass_kg"]), float(row["neck_length_m"]), str(row["sex"]))
-    m = osim.Model(str(out))
-    s = m.initSystem()
     t = sub.topology
-    masses = np.array([m.getBodySet().get(b).getMass() for b in t.body_names])
-    np.testing.assert_allclose(masses, np.asarray(sub.bodies.mass), rtol=1e-15)
-    fs, ms = m.getForceSet(), m.getMuscles()
-    for q in np.random.default_rng(2).uniform(-0.3, 0.3, (5, t.n_dof)):
-        twin.set_state(m, s, t.coordinate_names, q)
-        lo = np.array([osim.Ligament.safeDownCast(fs.get(n)).getLength(s) for n in t.ligament_names])
-        mo = np.array([ms.get(n).getLength(s) for n in t.muscle_names])
-        np.testing.assert_allclose(lo, np.asarray(K.ligament_lengths(sub, q)), rtol=0, atol=LENGTH_TOL)
-        np.testing.assert_allclose(mo, np.asarray(K.muscle_lengths(sub, q)), rtol=0, atol=LENGTH_TOL)
-    assert abs(masses[-1] - float(model.bodies.mass[-1])) > 1e-3  # the subject really differs
+    poses = np.random.default_rng(2).uniform(-0.3, 0.3, (5, t.n_dof))
+    got = _read_exported(tmp_path, out, poses)
+    assert str(got["log"]) == "", str(got["log"])
+    np.testing.assert_allclose(got["masses"], np.asarray(sub.bodies.mass), rtol=1e-15)
+    lig = np.asarray(jax.vmap(lambda q: K.ligament_lengths(sub, q))(poses))
+    mus = np.asarray(jax.vmap(lambda q: K.muscle_lengths(sub, q))(poses))
+    np.testing.assert_allclose(got["ligament_length"], lig, rtol=0, atol=LENGTH_TOL)
+    np.testing.assert_allclose(got["muscle_length"], mus, rtol=0, atol=LENGTH_TOL)
+    _check_muscles(sub, got["muscle_params"])
+    assert abs(got["masses"][-1] - float(model.bodies.mass[-1])) > 1e-3  # the subject really differs
     assert "<Mesh" not in out.read_text()
