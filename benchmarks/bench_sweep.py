@@ -88,7 +88,7 @@ def curve(a):
         t0 = time.perf_counter()
         comp = simulate_batch.lower(m, s, opt, model_batched=True).compile()
         tc = time.perf_counter() - t0
-        ma = comp.memory_analysis()
+        ma = comp.compiled.memory_analysis()  # equinox's Compiled wraps jax's
         mem = (ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes) if ma else None
         t0 = time.perf_counter()
         traj = jax.block_until_ready(comp(m, s, opt, model_batched=True))
