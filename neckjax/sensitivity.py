@@ -9,7 +9,7 @@ every element's E_lin (80), m_rate (80) and F0 (72), by reverse mode through the
 backward pass per output gives all 232 derivatives. ``d output / d ln p`` is the change of the
 output per relative change of the parameter (a group's derivative is the sum over its elements).
 
-The ligament law is the C1-smooth variant by default (``--law exact`` for eq. 3-4 as written):
+The ligament law is the smooth (C2) variant by default (``--law exact`` for eq. 3-4 as written):
 the neutral posture puts every element at its rest length, exactly on the exact law's kink, and
 the derivative of the discrete solution through that kink is not defined (measured: reverse-mode
 tangents of the exact law grow by 10 orders of magnitude over a study run while finite
@@ -278,7 +278,7 @@ def run(args) -> int:
                       "measured data.", ""]
         lines += [f"Runs: {', '.join(sorted({r.subject for r in st.runs}))} x "
                   f"{', '.join(dict.fromkeys(r.condition for r in st.runs))} ({st.options.muscles} tendons, "
-                  f"{'C1-smooth' if st.options.smooth_ligaments else 'exact'} ligament law). "
+                  f"{'smooth (C2)' if st.options.smooth_ligaments else 'exact'} ligament law). "
                   "Derivatives d output / d ln p by reverse mode through the solver; a group's is the sum over "
                   "its elements; phase windows held at the unperturbed run's.", ""]
         for o, fn in figs:
@@ -307,7 +307,7 @@ def add_parser(sub):
     s.add_argument("--conditions", default=None, help="comma list (default: the four mild and two football)")
     s.add_argument("--muscles", choices=("rigid", "compliant"), default="rigid")
     s.add_argument("--law", choices=("smooth", "exact"), default="smooth",
-                   help="ligament law: the C1-smooth variant (default; derivatives are defined) or eq. 3-4 as written")
+                   help="ligament law: the smooth (C2) variant (default; derivatives are defined) or eq. 3-4 as written")
     s.add_argument("--out", type=Path, required=True, help="output directory (replaced as a whole)")
     s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
     s.add_argument("--quiet", action="store_true")

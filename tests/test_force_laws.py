@@ -57,8 +57,8 @@ def test_ligament_force_is_the_product():
 
 
 def test_smooth_variant_difference_is_bounded_and_local():
-    """C1 variant: equal to the exact law outside the blend bands; inside, the gap is at most
-    A E delta / 4 (strain blends) and m delta / 4 / ln b (rate blend)."""
+    """Smooth variant: equal to the exact law outside the blend bands; inside, the gap is at most
+    A E 3 delta / 16 (strain blends) and m 3 delta / 16 / ln b (rate blend)."""
     l0, A, et, Et, El = P.values()
     eps = np.linspace(-0.05, 0.6, 20001)
     exact, smooth = fl(l0 * (1 + eps)), fl(l0 * (1 + eps), smooth=True)
@@ -66,12 +66,22 @@ def test_smooth_variant_difference_is_bounded_and_local():
     far = (np.abs(eps) > d) & (np.abs(eps - et) > d)
     assert np.abs(exact - smooth)[far].max() < 1e-12
     gap = np.abs(exact - smooth).max()
-    assert gap <= A * max(Et, abs(El - Et)) * d / 4 * (1 + 1e-9)
+    assert gap <= A * max(Et, abs(El - Et)) * d * 3 / 16 * (1 + 1e-9)
     v = np.exp(np.linspace(-1, 3, 4001)) * L.QUASI_STATIC_RATE
     ge = np.abs(L.force_velocity(v, 1.3) - L.force_velocity(v, 1.3, smooth=True))
-    assert ge.max() <= 1.3 * L.SMOOTH_LOG_RATE / 4 * (1 + 1e-9)
+    assert ge.max() <= 1.3 * L.SMOOTH_LOG_RATE * 3 / 16 * (1 + 1e-9)
     assert ge[np.abs(np.log(v / L.QUASI_STATIC_RATE)) > L.SMOOTH_LOG_RATE].max() < 1e-12
     print(f"smooth-vs-exact max gap: force-length {gap:.3e} N, rate factor {ge.max():.3e}")
+
+
+def test_smooth_ramp_is_c2():
+    """The blend meets 0 and x with equal value, slope and curvature at -delta and +delta."""
+    d = 0.01
+    r = lambda x: L.ramp(x, d)  # noqa: E731
+    r1, r2 = jax.grad(r), jax.grad(jax.grad(r))
+    for edge, (v, s1) in ((-d, (0.0, 0.0)), (d, (d, 1.0))):
+        for x in (edge * (1 - 1e-9), edge * (1 + 1e-9)):
+            assert abs(float(r(x)) - v) < 1e-10 and abs(float(r1(x)) - s1) < 1e-7 and abs(float(r2(x))) < 1e-5
 
 
 def test_smooth_variant_is_c1():

@@ -10,9 +10,10 @@
 
 The paper writes ``log`` without a base; ``log_base`` is an explicit option (``e``, the default,
 or 10; see README). Written as ramps: f_L = A (E_toe r(eps) + (E_lin - E_toe) r(eps - eps_toe)),
-f_V = 1 + m_rate r(ln(v / v0)) / ln(b), with r the ramp max(x, 0). The C1-smooth variant replaces
-each ramp by a quadratic blend of half-width ``delta`` around its kink, so that gradient-based
-fitting does not see jumps in the derivative; away from the kinks it equals the exact law.
+f_V = 1 + m_rate r(ln(v / v0)) / ln(b), with r the ramp max(x, 0). The smooth variant replaces
+each ramp by the quartic blend (x + delta)^3 (3 delta - x) / (16 delta^3) over |x| <= delta, which
+joins 0 and x with matching first and second derivatives (C2), so that gradients, and finite
+differences of them, see no jumps; away from the kinks it equals the exact law.
 """
 
 from __future__ import annotations
@@ -27,11 +28,13 @@ SMOOTH_LOG_RATE = 0.1  # half-width of the rate blend, in ln(v / v0)
 
 
 def ramp(x, delta=None):
-    """max(x, 0); with ``delta``, the C1 quadratic blend over |x| <= delta."""
+    """max(x, 0); with ``delta``, the C2 quartic blend over |x| <= delta (gap to max(x, 0) at most
+    3 delta / 16, at x = 0)."""
     if delta is None:
         return jnp.maximum(x, 0.0)
-    quad = (x + delta) ** 2 / (4.0 * delta)
-    return jnp.where(x <= -delta, 0.0, jnp.where(x >= delta, x, quad))
+    xc = jnp.clip(x, -delta, delta)
+    blend = (xc + delta) ** 3 * (3.0 * delta - xc) / (16.0 * delta ** 3)
+    return jnp.where(x <= -delta, 0.0, jnp.where(x >= delta, x, blend))
 
 
 def force_length(length, rest_length, area, toe_strain, E_toe, E_lin, smooth=False):
