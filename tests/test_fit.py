@@ -231,18 +231,19 @@ def test_kinematics_gradient_equals_central_differences(recovery_files):
     of the same loss, float64: within 1e-5 relative. C1-smooth ligament law (the exact law's kinks
     sit at the rest lengths, where the neutral posture puts every element, and make the
     derivative of the discrete solution ill-defined) and a tight tolerance, so that the
-    differences are not drowned by the adaptive solver's noise (~rtol / h)."""
+    differences are not drowned by the adaptive solver's noise (~rtol / h; h = 2e-4, where the
+    fourth-order truncation error of this C2 loss is ~1e-6)."""
     d = recovery_files
     spec = json.loads((d / "scenario.json").read_text())
     spec["model"]["smooth_ligaments"] = True
-    spec["solver"] = {"rtol": 1e-10, "atol": 1e-12, "max_steps": 100000}
+    spec["solver"] = {"rtol": 1e-12, "atol": 1e-14, "max_steps": 200000}
     (d / "scenario_smooth.json").write_text(json.dumps(spec))
     pr = build_problem("kinematics", d / "measured" / "trajectory.csv", ["m_rate", "E_lin:AF", "F0:SCM"],
                        d / "scenario_smooth.json", log=_quiet)
     f = objective(pr, FitSettings())
     z0 = jnp.array([0.05, -0.05, 0.02])
     g = np.asarray(jax.jit(jax.grad(f))(z0))
-    fd = fourth_order_difference(jax.jit(f), z0, 1e-3)
+    fd = fourth_order_difference(jax.jit(f), z0, 2e-4)
     np.testing.assert_allclose(g, fd, rtol=1e-5)
 
 
