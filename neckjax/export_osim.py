@@ -352,10 +352,8 @@ def _cmd_export_osim(args) -> int:
     from .io import _number
     from .model import load_model, scale_mask, scale_model
 
-    try:
-        import opensim  # noqa: F401
-    except ImportError:
-        raise CommandError("export-osim needs OpenSim: pip install -e '.[opensim]'") from None
+    if Path(args.out).suffix != ".osim":
+        raise ValueError(f"{args.out}: the output file must end in .osim")
     scale = parse_scale(args.scale)
     model = load_model(args.params)
     for key, v in scale.items():
@@ -364,6 +362,10 @@ def _cmd_export_osim(args) -> int:
             raise ValueError(f"--scale: {key} must be positive, got {v}")
     if (args.cohort is None) != (args.subject is None):
         raise CommandError("--cohort and --subject go together")
+    try:  # after the checks of the arguments, which need no OpenSim
+        import opensim  # noqa: F401
+    except ImportError:
+        raise CommandError("export-osim needs OpenSim: pip install -e '.[opensim]'") from None
     if args.subject is not None:
         from .cohort import subject_model
         from .cohort_io import read_cohort

@@ -9,6 +9,7 @@ skipped without the opensim extra.
 """
 
 import dataclasses
+import importlib.util
 import json
 import subprocess
 import sys
@@ -25,6 +26,9 @@ from neckjax.model import scale_model
 from neckjax.simulate import simulate
 
 CASES = ("passive_posterior_ligaments", "rigid_posterior_ligaments")  # the first is exported afresh below
+# OpenSim runs only in subprocesses: the test session never imports it (its libraries and JAX's
+# in one process are not a combination these tests should depend on).
+needs_opensim = pytest.mark.skipif(importlib.util.find_spec("opensim") is None, reason="needs the opensim extra")
 LENGTH_TOL = 1e-12  # m: the same straight lines between the same points (observed ~1e-16)
 TRAJ_TOL = 1e-4  # rad, every coordinate and output sample (observed ~4e-7)
 
@@ -106,10 +110,10 @@ def _check_muscles(model, params):
 
 
 @pytest.mark.opensim
+@needs_opensim
 def test_exported_file_loads_and_agrees(tmp_path, passive_case):
     """Export afresh (the command), read it in OpenSim: no warnings, same lengths, same muscle
     parameters, same run."""
-    pytest.importorskip("opensim")
     from neckjax.export_osim import RATE_NOTE
 
     (spec, _, _, scaled, _), neckjax_trajectory = passive_case
@@ -134,12 +138,13 @@ def test_exported_file_loads_and_agrees(tmp_path, passive_case):
 
 def test_export_rejects_bad_scale_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "neck.osim"
-    pytest.importorskip("opensim")
+    imported = "opensim" in sys.modules
     assert main(["export-osim", "--out", str(out), "--scale", '{"E_lin:NOPE": 1.2}']) == 2
     assert "NOPE" in capsys.readouterr().err
     assert main(["export-osim", "--out", str(out), "--scale", '{"E_lin": -1}']) == 2
     assert main(["export-osim", "--out", str(tmp_path / "neck.txt")]) == 2
     assert not any(tmp_path.iterdir())
+    assert ("opensim" in sys.modules) == imported  # the arguments were checked before OpenSim was needed
 
 
 def test_export_cli_help_needs_no_opensim():
@@ -149,9 +154,9 @@ def test_export_cli_help_needs_no_opensim():
 
 
 @pytest.mark.opensim
+@needs_opensim
 def test_exported_subject_model_equals_neckjax(tmp_path, model):
     """A cohort subject (geometry and masses scaled): masses and lengths as neckjax's subject model."""
-    pytest.importorskip("opensim")
     from neckjax.cohort import subject_model
     from neckjax.cohort_io import default_cohort_dir, read_cohort
 
