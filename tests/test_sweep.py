@@ -70,6 +70,7 @@ def test_sweep_resumes_to_the_uninterrupted_table(model, tmp_path):
         W.run_sweep(model, small_spec(chunk=2), tmp_path / "part", log=lambda *a: None)
 
 
+@pytest.mark.slow  # compiles simulate_batch and the analysis besides the sweep: ~90 s on two busy cores
 def test_rows_equal_direct_runs(model, tmp_path):
     """Each row is its scale point applied to its scenario: peaks equal a run of simulate_batch."""
     spec = small_spec()
