@@ -18,8 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import time
 from datetime import date
 from pathlib import Path
@@ -33,6 +31,8 @@ import numpy as np  # noqa: E402
 import neckjax  # noqa: E402
 from neckjax.io import build_scenario  # noqa: E402
 from neckjax.simulate import simulate_batch, stack  # noqa: E402
+
+from machine_info import machine  # noqa: E402, F401 (re-exported for bench_fit)
 
 OUT = Path(__file__).resolve().parent / "results"
 
@@ -51,19 +51,6 @@ def impact_spec(k: int, t_end=0.3, muscles="compliant", ligament_rate=True):
             "load": {"body": "skull", "point": "com", "frame": "ground",
                      "t": [0.0] + [float(x) for x in t] + [t_end], "force": [[0.0, 0.0, 0.0]] + force + [[0.0, 0.0, 0.0]]},
             "t_end": t_end, "output_dt": 0.001}
-
-
-def machine():
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "jax": jax.__version__, "backend": jax.default_backend(),
-            "devices": [str(d) for d in jax.devices()], "python": platform.python_version()}
 
 
 def build(model, specs, **opts):
