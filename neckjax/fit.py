@@ -103,7 +103,6 @@ def objective(problem: Problem, settings: FitSettings):
 def build_problem(kind: str, target_path, keys, scenario_path=None, params=None, include_excluded=False,
                   log=print, ratio_column: str = "ratio") -> Problem:
     """Read and validate every input (before anything is written); returns the problem."""
-    import jax.numpy as jnp
     import numpy as np
 
     from . import targets as T
