@@ -1,7 +1,12 @@
+import os
 from pathlib import Path
 
-import jax
-import pytest
+# The commands' persistent compilation cache stays off in the tests (commands run in-process here;
+# the cache is exercised by the sweep tests in subprocesses and measured in benchmarks/).
+os.environ.setdefault("NECKJAX_COMPILATION_CACHE", "off")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
