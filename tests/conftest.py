@@ -21,3 +21,12 @@ def model():
     import neckjax
 
     return neckjax.load_model()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module: a full run compiles dozens of large
+    solver programs in one process, and holding them all made XLA abort during a later compile
+    on this machine (not reproducible in isolation)."""
+    yield
+    jax.clear_caches()
