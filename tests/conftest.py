@@ -26,7 +26,7 @@ def model():
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop JAX's compiled programs after each test module: a full run compiles dozens of large
-    solver programs in one process, and holding them all made XLA abort during a later compile
-    on this machine (not reproducible in isolation)."""
+    solver programs in one process; XLA aborted once during a late compile of such a run on the
+    development machine (not reproducible in isolation, cause unknown), so the process is kept small."""
     yield
     jax.clear_caches()
