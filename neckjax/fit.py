@@ -427,7 +427,7 @@ def provenance(problem: Problem, settings: FitSettings, argv, params=None) -> di
         except metadata.PackageNotFoundError:
             vers[pkg] = None
     return {
-        "command": ["python", "-m", "neckjax.fit", *argv],
+        "command": ["python", "-m", "neckjax.fit", *argv[1:]] if argv[:1] == ["fit"] else ["python", "-m", "neckjax", *argv],
         "date_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "python": platform.python_version()},
