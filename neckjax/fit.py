@@ -210,7 +210,7 @@ def _kinematics_problem(model, specs, built, target_path, keys, scenario_path):
     if len(starts_at_zero) != 1:
         raise ValueError(f"{target_path}: the trajectories must all start at the scenario's start, or all after it")
     offset = 0 if starts_at_zero.pop() else 1  # output times: [t0, *target times] unless they start at t0
-    scen = stack([dataclasses_replace_ts(b[0], jnp.concatenate([b[0].ts[:offset], jnp.asarray(t, dtype)]))
+    scen = stack([_with_output_times(b[0], jnp.concatenate([b[0].ts[:offset], jnp.asarray(t, dtype)]))
                   for b, t in zip(built, times)])
     dense = stack([b[0] for b in built])
     scales = [b[2] for b in built]
@@ -224,7 +224,7 @@ def _kinematics_problem(model, specs, built, target_path, keys, scenario_path):
     return target, T.kinematics_loss_fn(target, simulate_runs, offset), lambda m: jax.device_get(plot_runs(m))
 
 
-def dataclasses_replace_ts(scenario, ts):
+def _with_output_times(scenario, ts):
     import equinox as eqx
 
     return eqx.tree_at(lambda s: s.ts, scenario, ts)
@@ -627,7 +627,7 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--quiet", action="store_true")
 
 
-def _guess_kind(target: Path, scenario) -> str:
+def _guess_kind(target: Path) -> str:
     if target.is_file():
         try:
             head = target.read_text(errors="replace").splitlines()
@@ -672,7 +672,7 @@ def run(args) -> int:
             raise CommandError(f"{out}: holds a finished fit (fitted.json); choose another --out")
         if (out / CHECKPOINT).exists():
             raise CommandError(f"{out}: holds an unfinished fit; continue it with --resume {out}")
-        kind = args.target_kind or _guess_kind(args.target, args.scenario)
+        kind = args.target_kind or _guess_kind(args.target)
         settings = FitSettings(optimizer=args.optimizer, steps=args.steps, starts=args.starts,
                                lower=args.bounds[0], upper=args.bounds[1], learning_rate=args.learning_rate,
                                seed=args.seed)
