@@ -28,7 +28,12 @@ from neckjax.simulate import simulate
 CASES = ("passive_posterior_ligaments", "rigid_posterior_ligaments")  # the first is exported afresh below
 # OpenSim runs only in subprocesses: the test session never imports it (its libraries and JAX's
 # in one process are not a combination these tests should depend on).
-needs_opensim = pytest.mark.skipif(importlib.util.find_spec("opensim") is None, reason="needs the opensim extra")
+# An installed OpenSim is a regular package; the folder tests/opensim (the cross-check scripts) is
+# seen as a namespace package named "opensim" when tests/ is on sys.path, so the origin is checked.
+_OPENSIM = importlib.util.find_spec("opensim")
+needs_opensim = pytest.mark.skipif(
+    _OPENSIM is None or _OPENSIM.origin is None, reason="needs the opensim extra"
+)
 LENGTH_TOL = 1e-12  # m: the same straight lines between the same points (observed ~1e-16)
 TRAJ_TOL = 1e-4  # rad, every coordinate and output sample (observed ~4e-7)
 
