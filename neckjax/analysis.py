@@ -59,6 +59,40 @@ CONTRIBUTORS = ("external", "gravity", "active_muscle", "passive_muscle", "ligam
 PHASES = ("pre-motion", "acceleration", "deceleration", "post-motion")
 POST_MOTION_ALPHA = 10.0  # rad/s^2: |alpha| below this for the rest of the run = post-motion
 REGULARISATION = 1e-3  # eq. 10 ratios use theta_dot / (theta_dot^2 + (1e-3 max|theta_dot|)^2)
+# How eq. 10's dl/dtheta is taken: "rigid" = for a rotation dtheta of the head carried rigidly by the
+# whole neck about the T1-C7 joint centre (the moments are then those about that point, and their
+# impulses sum to the head-neck angular momentum change); "along-run" = the ratio of the sampled
+# lengthening speed and head angular velocity along the simulated motion (no balance law holds).
+MOMENT_ARMS = ("rigid", "along-run")
+REFERENCE_JOINT = "auxt1jnt"  # the reference point of the moments: this joint's centre, fixed in ground
+
+
+def rigid_chain_moment_arms(topology, kin, P):
+    """dl/dtheta of every muscle and ligament, and the moments about ``P`` of gravity and the
+    external load, for a rigid rotation of the moving chain (every body but the torso, body 0)
+    about each ground axis through ``P`` (eq. 10 with the whole neck carried by the head).
+
+    A point x on the chain moves by n x (x - P) per unit rotation about n, so a straight segment
+    along unit d lengthens by n . ((x_b - P) - (x_a - P)) x d: the moment arms are cross products,
+    one column per axis. Returns ``(ma_muscle (n_m, 3), ma_ligament (n_l, 3), lever_com (n_b, 3))``;
+    moments are ``-T ma`` for a tension T and ``lever x F`` for a point force (zero lever on the torso).
+    """
+    dt = kin.o.dtype
+    on = lambda bodies: jnp.asarray([b != 0 for b in bodies], dt)[:, None]  # noqa: E731
+    pb = topology.point_body
+    a = tuple(pb[s[0]] for s in topology.segments)
+    b = tuple(pb[s[1]] for s in topology.segments)
+    owner = tuple(topology.point_muscle[s[0]] for s in topology.segments)
+    seg = jnp.cross(on(b) * (kin.seg_point_b - P) - on(a) * (kin.seg_point_a - P), kin.seg_dir)
+    ma_m = K.scatter_sum(owner, seg, len(topology.muscle_names))
+    b1 = tuple(i for i, _ in topology.ligament_bodies)
+    b2 = tuple(j for _, j in topology.ligament_bodies)
+    if topology.ligament_names:
+        ma_l = jnp.cross(on(b2) * (kin.lig_point_2 - P) - on(b1) * (kin.lig_point_1 - P), kin.lig_dir)
+    else:
+        ma_l = jnp.zeros((0, 3), dt)
+    lever_com = on(range(len(topology.body_names))) * (kin.com - P)
+    return ma_m, ma_l, lever_com
 
 
 def _sample(model, scenario, options, t, q, u, fiber):
@@ -82,7 +116,7 @@ def _sample(model, scenario, options, t, q, u, fiber):
     theta = jnp.stack([jnp.arctan2(R[2, 1], R[1, 1]), jnp.arctan2(R[0, 2], R[2, 2]), jnp.arctan2(R[1, 0], R[0, 0])])
     # angular momentum of the skull about the T1-C7 joint centre (fixed in ground)
     J = model.joints
-    j = model.topology.joint_names.index("auxt1jnt")
+    j = model.topology.joint_names.index(REFERENCE_JOINT)
     P = J.parent_p[j]
     c = kin.com[sk]
     Ic = R @ model.bodies.inertia[sk] @ R.T
@@ -99,9 +133,14 @@ def _sample(model, scenario, options, t, q, u, fiber):
     vcom = twist[:, 3:] + jnp.cross(twist[:, :3], kin.com - kin.o)
     lb = options.load_body
     vload = twist[lb, 3:] + jnp.cross(twist[lb, :3], kin.load_point - kin.o[lb])
+    # eq. 10 for a rigid rotation of the chain about P: moment arms and moments about each axis
+    ma_m, ma_l, lever_com = rigid_chain_moment_arms(model.topology, kin, P)
+    lever_load = (lb != 0) * (kin.load_point - P)
     mf = fo.muscle
     out = dict(theta=theta, omega=w, alpha=wd, acc=ac, H=H, H_chain=H_chain,
                P_external=fo.external @ vload, P_gravity=jnp.sum(fo.gravity * vcom),
+               M_external=jnp.cross(lever_load, fo.external), M_gravity=jnp.sum(jnp.cross(lever_com, fo.gravity), 0),
+               ma_muscle_rigid=ma_m, ma_ligament_rigid=ma_l,
                muscle_length=kin.muscle_length, muscle_speed=kin.muscle_speed,
                ligament_length=kin.ligament_length, ligament_speed=kin.ligament_speed,
                ligament_force=fo.ligament, external=fo.external)
@@ -146,28 +185,43 @@ def eq10_ratio(num, theta_dot, eps):
     return num * (w[:, None] if np.ndim(num) == 2 else w)
 
 
-def analyse_run(t, s, run, model_topology, onset):
+def analyse_run(t, s, run, model_topology, onset, moment_arms: str = "rigid"):
     """Moments, impulses per phase and group, and head kinematics of one run (numpy).
 
     ``s``: this run's slice of :func:`sample_batch`. Planar angle: about z (sagittal runs) or x
     (coronal), signed so that the impact direction is positive. Eq. 10: the moment arm of a
-    force element is ma = dl/dtheta along the run, here -l_dot/theta_dot (so that moment =
-    tension x ma is positive when it turns the head the impact's way), and the moment of a
-    point force (gravity, the load) its power over theta_dot.
-    """
-    import pandas as pd  # noqa: F401
+    force element is ma = dl/dtheta, signed here as -dl/dtheta so that moment = tension x ma is
+    positive when it turns the head the impact's way.
 
+    ``moment_arms="rigid"`` (default): dtheta is a rotation of the head carried rigidly by the
+    whole neck about the T1-C7 joint centre P; the moments are the moments about P of the forces
+    on the head-neck chain (elements between two vertebrae give none), and over any interval their
+    impulses sum to the change of the chain's angular momentum about P (Euler's law: P is fixed
+    and the T1-C7 joint's reaction passes through it). ``"along-run"``: -l_dot/theta_dot along
+    the simulated motion and, for point forces, power over theta_dot; these sum to the kinetic
+    energy rate over theta_dot, which is no angular momentum balance of a many-body neck.
+    """
+    if moment_arms not in MOMENT_ARMS:
+        raise ValueError(f"moment_arms must be one of {MOMENT_ARMS}, got {moment_arms!r}")
     ax = 2 if run.direction == "extension" else 0
     sg = run.sign
     th = sg * np.unwrap(s["theta"][:, ax])  # continuous through +-pi (football runs may turn that far)
     thd = sg * s["omega"][:, ax]
     al = sg * s["alpha"][:, ax]
-    eps = REGULARISATION * np.abs(thd).max()
-    ma_m = eq10_ratio(-s["muscle_speed"], thd, eps)  # (n_t, n_muscles)
-    ma_l = eq10_ratio(-s["ligament_speed"], thd, eps)
+    if moment_arms == "rigid":
+        ma_m = -sg * s["ma_muscle_rigid"][:, :, ax]  # (n_t, n_muscles)
+        ma_l = -sg * s["ma_ligament_rigid"][:, :, ax]
+        ext, grav = sg * s["M_external"][:, ax], sg * s["M_gravity"][:, ax]
+        H = sg * s["H_chain"][:, ax]
+    else:
+        eps = REGULARISATION * np.abs(thd).max()
+        ma_m = eq10_ratio(-s["muscle_speed"], thd, eps)
+        ma_l = eq10_ratio(-s["ligament_speed"], thd, eps)
+        ext, grav = eq10_ratio(s["P_external"], thd, eps), eq10_ratio(s["P_gravity"], thd, eps)
+        H = sg * s["H"][:, ax]
     moments = {
-        "external": eq10_ratio(s["P_external"], thd, eps),
-        "gravity": eq10_ratio(s["P_gravity"], thd, eps),
+        "external": ext,
+        "gravity": grav,
         "active_muscle_elements": s["muscle_active"] * ma_m,
         "passive_muscle_elements": s["muscle_passive"] * ma_m,
         "ligament_elements": s["ligament_force"] * ma_l,
@@ -175,7 +229,6 @@ def analyse_run(t, s, run, model_topology, onset):
     moments["active_muscle"] = moments["active_muscle_elements"].sum(1)
     moments["passive_muscle"] = moments["passive_muscle_elements"].sum(1)
     moments["ligament"] = moments["ligament_elements"].sum(1)
-    H = sg * s["H"][:, ax]
     ph = phases(t, al, onset)
     ext_total = np.trapezoid(moments["external"], t)
     rows, grows, closure = [], [], []
@@ -204,12 +257,18 @@ def analyse_run(t, s, run, model_topology, onset):
                 alpha=al, lin_acc=lin, phases=ph, ext_total=ext_total, ma_muscle=ma_m, ma_ligament=ma_l)
 
 
-def analyse_batch(base, models, scenarios, traj, options, runs):
-    """Analyse every run of a study batch. Returns DataFrames and per-run arrays."""
+def analyse_batch(base, models, scenarios, traj, options, runs, moment_arms: str = "rigid"):
+    """Analyse every run of a study batch (torso fixed to ground). Returns DataFrames and per-run
+    arrays; ``moment_arms`` as :func:`analyse_run`."""
     import pandas as pd
 
     from .study import PRELOAD_S, WINDOW_S
 
+    if options.free_torso or scenarios.torso is not None:
+        raise ValueError("the moment analysis takes moments about the T1-C7 joint centre fixed in ground: "
+                         "it needs the torso fixed")
+    if options.bushings:
+        raise ValueError("the moment analysis has no bushing contributor: run the study with bushings off")
     s = sample_batch(models, scenarios, traj, options)
     t = np.asarray(traj.ts[0])
     topo = base.topology
@@ -217,7 +276,7 @@ def analyse_batch(base, models, scenarios, traj, options, runs):
     win = (t >= PRELOAD_S - 1e-9) & (t < PRELOAD_S + (WINDOW_S[1] - WINDOW_S[0]) - 1e-9)
     for k, run in enumerate(runs):
         sk = jax.tree.map(lambda x: np.asarray(x[k]), s)
-        r = analyse_run(t, sk, run, topo, onset=float(run.load_t[0]))
+        r = analyse_run(t, sk, run, topo, onset=float(run.load_t[0]), moment_arms=moment_arms)
         rows += r["rows"]
         grows += r["group_rows"]
         closure += r["closure"]

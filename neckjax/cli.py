@@ -210,7 +210,8 @@ def _cmd_study(args) -> int:
         model = scale_model(model, parse_scale(args.scale))
     opts = Options(muscles=args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e)
     try:
-        results = run_study(model, cohort, opts, strength_reference=args.strength_reference, log=log)
+        results = run_study(model, cohort, opts, strength_reference=args.strength_reference, log=log,
+                            moment_arms=args.moment_arms)
     except RuntimeError as e:
         raise CommandError(f"{e}; nothing written") from None
     write_study(results, cohort, args.out, log=log)
@@ -268,6 +269,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scale", default=None, help='factors on the base model before the subjects are made, as the '
                                                  'scenario "scale": JSON (e.g. \'{"m_rate": 0.07}\') or a file '
                                                  '(a fit\'s fitted.json)')
+    s.add_argument("--moment-arms", choices=("rigid", "along-run"), default="rigid",
+                   help="eq. 10's dl/dtheta for a rotation of the head carried rigidly by the neck about T1-C7 "
+                        "(default: moments about that point, impulses close on the head-neck angular momentum) "
+                        "or along the simulated motion (README: 'Moment arms')")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_study)

@@ -71,12 +71,14 @@ def run_outputs(model, scenario, options, weights, axis, sign):
 
     ``weights`` (3, n_t): trapezoid weights of the whole run, the acceleration and deceleration
     phases; ``axis`` one-hot (3,) of the plane's rotation axis; ``sign`` +-1 (impact direction).
-    Moments as :func:`neckjax.analysis.analyse_run` (eq. 10 with the same regularisation).
+    Moments as :func:`neckjax.analysis.analyse_run` with its default moment arms (eq. 10 for a
+    rotation of the head carried rigidly by the neck about T1-C7: no division by the head's angular
+    velocity, so the moments are smooth functions of the state).
     """
     import jax
     import jax.numpy as jnp
 
-    from .analysis import REGULARISATION, _sample
+    from .analysis import _sample
     from .simulate import _solve
 
     traj = _solve(model, scenario, options)
@@ -85,13 +87,13 @@ def run_outputs(model, scenario, options, weights, axis, sign):
     th = sign * jnp.unwrap(s["theta"] @ axis)
     thd = sign * (s["omega"] @ axis)
     al = sign * (s["alpha"] @ axis)
-    eps = REGULARISATION * jnp.max(jnp.abs(thd))
-    w = thd / (thd ** 2 + eps ** 2)
+    ma_m = sign * (s["ma_muscle_rigid"] @ axis)  # (n_t, n_muscles): dl/dtheta about the impact's axis
+    ma_l = sign * (s["ma_ligament_rigid"] @ axis)
     moments = jnp.stack([
-        s["P_external"] * w,
-        w * jnp.sum(-s["muscle_active"] * s["muscle_speed"], axis=1),
-        w * jnp.sum(-s["muscle_passive"] * s["muscle_speed"], axis=1),
-        w * jnp.sum(-s["ligament_force"] * s["ligament_speed"], axis=1),
+        sign * (s["M_external"] @ axis),
+        jnp.sum(-s["muscle_active"] * ma_m, axis=1),
+        jnp.sum(-s["muscle_passive"] * ma_m, axis=1),
+        jnp.sum(-s["ligament_force"] * ma_l, axis=1),
     ])  # (4, n_t): external, active, passive, ligament
     ext_total = jnp.sum(weights[0] * moments[0])
     shares = (moments[1:] @ weights[1:].T) / ext_total  # (3 contributors, 2 phases)

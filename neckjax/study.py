@@ -141,8 +141,11 @@ def scenarios(base: Model, runs: list[Run]) -> Scenario:
 
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
-              log=print):
-    """Build, integrate (one vmapped batch) and analyse the whole study. Returns a dict of results."""
+              log=print, moment_arms: str = "rigid"):
+    """Build, integrate (one vmapped batch) and analyse the whole study. Returns a dict of results.
+    ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.analyse_run`)."""
+    if moment_arms not in A.MOMENT_ARMS:
+        raise ValueError(f"moment_arms must be one of {A.MOMENT_ARMS}, got {moment_arms!r}")
     t0 = time.perf_counter()
     options = options or Options(muscles="rigid")
     log(f"building {len(cohort.subjects)} subject models and activation sets...")
@@ -160,7 +163,7 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     log(f"  done in {t_sim:.1f} s; solver steps {int(np.min(traj.num_steps))}-{int(np.max(traj.num_steps))}")
     log("analysing moments and impulses...")
     t2 = time.perf_counter()
-    results = A.analyse_batch(base, mstack, sc, traj, options, runs)
+    results = A.analyse_batch(base, mstack, sc, traj, options, runs, moment_arms=moment_arms)
     t_an = time.perf_counter() - t2
     results["activations"] = activations
     results["runs"] = runs
@@ -170,6 +173,8 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     results["metrics"] = _metrics(results, cohort, runs)
     results["timing_s"] = {"build": t_build, "simulate": t_sim, "analyse": t_an}
     results["options"] = dataclasses.asdict(options)
+    results["moment_arms"] = moment_arms
+    results["models"], results["scenarios"], results["trajectory"] = mstack, sc, traj
     return results
 
 
@@ -203,6 +208,19 @@ def summary_table(impulses):
     """Mean and sd over subjects of the normalized impulses, per condition, phase and contributor."""
     g = impulses.groupby(["condition", "phase", "contributor"], sort=False)["normalized"]
     return g.agg(["mean", "std", "count"]).reset_index()
+
+
+def _closure_sentence(moment_arms, closure) -> str:
+    d = closure["difference_over_external"].abs()
+    if moment_arms == "rigid":
+        what = ("Moment arms: eq. 10 for a rotation of the head carried rigidly by the neck about the T1-C7 joint "
+                "centre, so moments are about that point. Closure (sum of contributors - change of the head-neck "
+                "angular momentum about it, / external impulse)")
+    else:
+        what = ("Moment arms: eq. 10 along the simulated motion (-l_dot / theta_dot), which is no balance law. "
+                "Gap (sum of contributors - change of the head's angular momentum about the T1-C7 joint centre, "
+                "/ external impulse)")
+    return f"{what}: median {d.median():.2g}, max {d.max():.2g}."
 
 
 def write_study(results: dict, cohort: Cohort, out, log=print):
@@ -256,7 +274,9 @@ def write_study(results: dict, cohort: Cohort, out, log=print):
         plots.moment_histories(results["per_run"], results["runs"], results["t"], results["topology"],
                                tmp / "fig3_football.png", first, FOOTBALL_CONDITIONS, synthetic, by="type")
         meta = {"neckjax": __version__, "cohort": cohort.metadata, "options": results["options"],
-                "timing_s": results["timing_s"], "runs": len(results["runs"])}
+                "timing_s": results["timing_s"], "runs": len(results["runs"]),
+                "moment_arms": results.get("moment_arms", "rigid"),
+                "moment_reference": "T1-C7 joint centre (auxt1jnt), fixed in ground"}
         (tmp / "study.json").write_text(json.dumps(meta, indent=1, default=str) + "\n")
         shares = summary[summary["phase"].isin(["acceleration", "deceleration"])
                          & summary["contributor"].isin(["active_muscle", "passive_muscle", "ligament", "gravity"])]
@@ -273,9 +293,7 @@ def write_study(results: dict, cohort: Cohort, out, log=print):
                   f"analyse {results['timing_s']['analyse']:.0f} s.", "",
                   "Mean normalized angular impulse (contributor impulse / external impulse of the run; "
                   "+ = in the impact direction):", "", markdown_table(pivot.round(3).reset_index()), "",
-                  "Closure (sum of contributors - head angular momentum change about the T1-C7 joint, / external "
-                  f"impulse): median {closure['difference_over_external'].abs().median():.3f}, "
-                  f"max {closure['difference_over_external'].abs().max():.3f}.", "",
+                  _closure_sentence(results.get("moment_arms", "rigid"), closure), "",
                   "Figures: fig1_impulses.png, fig2_moments.png, fig3_football.png."]
         (tmp / "report.md").write_text("\n".join(lines) + "\n")
         if out.exists():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from neckjax import cohort as C
-from neckjax.analysis import CONTRIBUTORS, PHASES
+from neckjax.analysis import CONTRIBUTORS, PHASES, REFERENCE_JOINT, analyse_run
 from neckjax.cli import main
 from neckjax.cohort_io import default_cohort_dir, read_cohort
 from neckjax.study import run_study
@@ -70,10 +70,10 @@ def test_eq10_moment_arms_agree_with_autodiff_along_the_run(one_subject):
     coh, res = one_subject
     worst = 0.0
     for k, run in enumerate(res["runs"]):
-        r = res["per_run"][k]
-        L = res["samples"]["muscle_length"][k]
-        th = r["theta"]
-        dth = np.gradient(th)
+        sk = {key: v[k] for key, v in res["samples"].items()}
+        r = analyse_run(res["t"], sk, run, res["topology"], onset=float(run.load_t[0]), moment_arms="along-run")
+        L = sk["muscle_length"]
+        dth = np.gradient(r["theta"])
         ok = np.abs(r["theta_dot"]) > 0.3 * np.abs(r["theta_dot"]).max()
         fd = -(np.gradient(L, axis=0) / dth[:, None])[ok]
         ad = r["ma_muscle"][ok]
@@ -83,12 +83,63 @@ def test_eq10_moment_arms_agree_with_autodiff_along_the_run(one_subject):
     assert worst < 2e-2  # the central differences of 1 kHz samples (second order) limit it
 
 
+def test_rigid_moment_arms_are_autodiff_derivatives_of_length(one_subject):
+    """The default eq. 10 moment arms (cross products with the lever about the T1-C7 centre)
+    against jax.jvp of the element lengths with respect to a rotation of the T1-C7 joint's parent
+    frame (which turns the whole neck and head rigidly about that point), at samples along every
+    run, for every muscle and ligament and both planar axes."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from neckjax import simulate as S
+    from neckjax.simulate import Options
+
+    coh, res = one_subject
+    j = res["topology"].joint_names.index(REFERENCE_JOINT)
+    opts = Options(muscles="rigid")
+
+    def lengths(model, scenario, q, axis, eps):
+        K = jnp.cross(jnp.eye(3), axis)  # row i = e_i x axis, so K @ v = axis x v: K = [axis]_x
+        Rn = jax.scipy.linalg.expm(eps * K)
+        m = eqx.tree_at(lambda mm: mm.joints.parent_R, model, model.joints.parent_R.at[j].set(Rn @ model.joints.parent_R[j]))
+        kin = S.element_kinematics(m, scenario, opts, q, jnp.zeros_like(q))
+        return kin.muscle_length, kin.ligament_length
+
+    @jax.jit
+    def dl(model, scenario, q, axis):
+        return jax.jvp(lambda e: lengths(model, scenario, q, axis, e), (0.0,), (1.0,))[1]
+
+    worst = 0.0
+    for k, run in enumerate(res["runs"]):
+        m = jax.tree.map(lambda x: x[k], res["models"])
+        sc = jax.tree.map(lambda x: x[k], res["scenarios"])
+        for i in range(0, len(res["t"]), 55):
+            q = jnp.asarray(res["trajectory"].q[k, i])
+            for ax in (0, 2):
+                dm, dlig = dl(m, sc, q, jnp.eye(3)[ax])
+                ma_m = res["samples"]["ma_muscle_rigid"][k, i, :, ax]
+                ma_l = res["samples"]["ma_ligament_rigid"][k, i, :, ax]
+                worst = max(worst, np.abs(ma_m - dm).max(), np.abs(ma_l - dlig).max())
+    print("worst |cross-product moment arm - jvp dl/dtheta| (m):", worst)
+    assert worst < 1e-12
+
+
 def test_closure_is_reported(one_subject):
+    """Must show: the contributors' impulses sum to the head-neck angular momentum change about
+    the T1-C7 joint centre within 2 % of the external impulse, in every run and phase."""
     coh, res = one_subject
     cl = res["closure"]
     assert len(cl) == 6 * 4
     print(cl.to_string())
     assert np.all(np.isfinite(cl["difference_over_external"]))
+    print("worst closure gap / external impulse:", cl["difference_over_external"].abs().max())
+    assert cl["difference_over_external"].abs().max() < 0.02
+    # the paper's eq. 10 along the run is no balance law: its gap is reported, not bounded
+    for k, run in enumerate(res["runs"]):
+        sk = {key: v[k] for key, v in res["samples"].items()}
+        r = analyse_run(res["t"], sk, run, res["topology"], onset=float(run.load_t[0]), moment_arms="along-run")
+        assert np.all(np.isfinite([c[-1] for c in r["closure"]]))
 
 
 def test_bad_cohort_stops_before_simulating(tmp_path, capsys):
