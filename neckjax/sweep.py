@@ -329,6 +329,11 @@ def chunk_inputs(plan: Plan, indices, dtype):
 
 # --- the per-impact kernel -------------------------------------------------------------------------
 
+# what analyse_run (default moment arms) reads of the analysis samples; the rest stays on the device
+IMPULSE_SAMPLE_KEYS = ("theta", "omega", "alpha", "acc", "H_chain", "M_external", "M_gravity", "ma_muscle_rigid",
+                       "ma_ligament_rigid", "muscle_active", "muscle_passive", "ligament_force")
+
+
 def summarise_one(model, scenario, traj, options, impulses: bool):
     """Outputs of one impact (jax): status, steps, peaks, and the samples the impulses need."""
     import jax
@@ -346,9 +351,7 @@ def summarise_one(model, scenario, traj, options, impulses: bool):
                        jnp.max(jnp.linalg.norm(smp["acc"], axis=-1))])
     out = {"peaks": peaks, "result": traj.result, "num_steps": traj.num_steps}
     if impulses:
-        out["samples"] = {k: smp[k] for k in ("theta", "omega", "alpha", "acc", "H", "P_external", "P_gravity",
-                                              "muscle_speed", "ligament_speed", "muscle_active",
-                                              "muscle_passive", "ligament_force")}
+        out["samples"] = {k: smp[k] for k in IMPULSE_SAMPLE_KEYS}
     return out
 
 

@@ -142,6 +142,19 @@ def test_closure_is_reported(one_subject):
         assert np.all(np.isfinite([c[-1] for c in r["closure"]]))
 
 
+def test_sweep_keeps_what_the_impulses_need(one_subject):
+    """The sweep carries only some analysis samples off the device: with just those, analyse_run
+    gives the study's rows exactly."""
+    from neckjax.sweep import IMPULSE_SAMPLE_KEYS
+
+    coh, res = one_subject
+    rows = []
+    for k, run in enumerate(res["runs"]):
+        sk = {key: res["samples"][key][k] for key in IMPULSE_SAMPLE_KEYS}
+        rows += analyse_run(res["t"], sk, run, res["topology"], onset=float(run.load_t[0]))["rows"]
+    assert rows == list(res["impulses"].itertuples(index=False, name=None))
+
+
 def test_bad_cohort_stops_before_simulating(tmp_path, capsys):
     import shutil
 
