@@ -21,6 +21,16 @@ from neckjax.forces import muscle as M
 REF = Path(__file__).resolve().parent / "data" / "opensim_muscle_reference.npz"
 
 
+def _force(*a):
+    """The compliant-tendon muscle's forces (first part of ``compliant_tendon``)."""
+    return M.compliant_tendon(*a)[0]
+
+
+def _rate(*a):
+    """Its d fT / dt (second part)."""
+    return M.compliant_tendon(*a)[1]
+
+
 @pytest.fixture(scope="module")
 def ref():
     with np.load(REF) as d:
@@ -138,11 +148,11 @@ def test_rigid_tendon_matches_opensim(states):
 def test_compliant_tendon_matches_opensim(states):
     s, m = states, ~states["rigid"]
     args = (*_params(s, m), s["fT"][m], s["fiber_damping"][m])
-    out = M.compliant_tendon_force(*args)
+    out = _force(*args)
     for field, key in FIELDS:
         np.testing.assert_allclose(getattr(out, field), s[key][m], rtol=1e-12, atol=1e-12,
                                    err_msg=field)
-    np.testing.assert_allclose(M.compliant_tendon_state_derivative(*args), s["dfT_dt"][m],
+    np.testing.assert_allclose(_rate(*args), s["dfT_dt"][m],
                                rtol=1e-10, atol=1e-10)
 
 
@@ -154,7 +164,7 @@ def test_explicit_mode_leaves_damping_out_of_equilibrium(states):
     np.testing.assert_allclose(s["tendon_force"][m] - s["active_along"][m] - s["passive_along"][m],
                                -damping, atol=1e-11)
     assert np.abs(damping[s["fiber_damping"][m] > 0]).max() > 1e-3
-    out = M.compliant_tendon_force(*_params(s, m), s["fT"][m], s["fiber_damping"][m])
+    out = _force(*_params(s, m), s["fT"][m], s["fiber_damping"][m])
     np.testing.assert_allclose(out.total - out.active - out.passive, -damping, atol=1e-11)
 
 
@@ -173,7 +183,7 @@ def test_equilibrium_matches_opensim(states):
     p0[6] = jnp.zeros_like(p[6])
     eq0 = M.compliant_tendon_equilibrium(*p0[1:], 0.0)
     ok0 = np.asarray(eq0.bracketed)
-    dfT = M.compliant_tendon_state_derivative(*p0, eq0.fT)
+    dfT = _rate(*p0, eq0.fT)
     assert np.abs(np.asarray(dfT)[ok0]).max() < 1e-9
 
 
@@ -199,8 +209,8 @@ def test_compliant_tendon_gradients(states):
     keys = ("F0", "l_opt", "l_ts", "alpha0", "vmax", "lMT", "vMT", "activation", "fT",
             "fiber_damping")
     args = [s[k] for k in keys]
-    check_grads(M.compliant_tendon_force, args, order=1, modes=("fwd", "rev"), eps=1e-7)
-    check_grads(M.compliant_tendon_state_derivative, args, order=1, modes=("fwd", "rev"),
+    check_grads(_force, args, order=1, modes=("fwd", "rev"), eps=1e-7)
+    check_grads(_rate, args, order=1, modes=("fwd", "rev"),
                 eps=1e-7)
 
 
@@ -234,7 +244,7 @@ def test_vmap_over_72_muscles(states):
     c = _seventy_two(states, False)
     keys_c = (*keys[:8], "fT", "fiber_damping")
     args_c = [c[k] for k in keys_c]
-    for fn in (M.compliant_tendon_force, M.compliant_tendon_state_derivative):
+    for fn in (_force, _rate):
         batched = jax.jit(jax.vmap(fn))(*args_c)
         direct = fn(*args_c)
         for a, b in zip(jax.tree_util.tree_leaves(batched), jax.tree_util.tree_leaves(direct)):
@@ -255,9 +265,9 @@ def test_dtype_follows_inputs():
     p = [f32(x) for x in (186.165, 0.108, 0.056123, 0.2618, 10.0, 0.17, 0.3, 0.5)]
     out = M.rigid_tendon_force(*p)
     assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(out))
-    out = M.compliant_tendon_force(*p, f32(0.4))
+    out = _force(*p, f32(0.4))
     assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(out))
-    assert M.compliant_tendon_state_derivative(*p, f32(0.4)).dtype == jnp.float32
+    assert _rate(*p, f32(0.4)).dtype == jnp.float32
     eq = M.compliant_tendon_equilibrium(*p[1:])
     assert eq.fT.dtype == jnp.float32
     # float32 lands within float32 precision of the float64 solution.

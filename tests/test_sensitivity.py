@@ -57,31 +57,32 @@ def test_outputs_are_the_studys_impulse_shares(one_run):
 
 
 @pytest.mark.slow
-def test_acceleration_shares_derivatives_equal_central_differences(model):
-    """d (active and passive muscle share, acceleration) / d ln(E_lin:ALL) by reverse mode =
-    central differences (h = 3e-4) within 1e-5, through SYN01's relaxed extension run (30 ms
-    pre-load + 300 ms), C2-smooth law, rtol 1e-12 (measured: 5.2e-6 and 2.3e-7).
-
-    Not asserted, and why: the deceleration shares and peak kinematics of this run amplify the
-    solver's local errors so much that central differences there are noise-dominated even at
-    rtol 1e-12 (their difference from reverse mode grows as h shrinks: 1e-3 at h = 1e-3, 5e-3 at
-    h = 3e-4), while the reverse-mode values agree between rtol 1e-10 and 1e-12 to 5-6 digits.
+def test_all_outputs_derivatives_equal_central_differences(model):
+    """d (every output) / d ln(E_lin:AF) by reverse mode = central differences within 1e-5
+    relative, through SYN01's relaxed extension run (30 ms pre-load + 300 ms), C2-smooth law,
+    rtol 1e-12; fourth-order differences with h = 3e-3 (measured: shares 6e-8 ... 1e-6, peak
+    angle and angular velocity 2e-8 and 9e-6; the peak angular acceleration, set by the load, has
+    derivative 0 both ways). AF is the group that carries the T1-C7 moment in extension, so every
+    share depends on it well above the differences' noise (with E_lin:ALL the deceleration
+    derivatives are ~1e-6 and central differences of this run are noise there).
     """
     cohort = read_cohort(default_cohort_dir())
     opts = Options(muscles="rigid", smooth_ligaments=True, rtol=1e-12, atol=1e-14, max_steps=300_000)
     st = Se.setup(model, cohort, None, ["extension_relaxed"], opts, log=lambda *a: None)
     m, s = _single(st)
-    mask = jnp.asarray([g == "ALL" for g in st.base.topology.ligament_groups], float)
+    mask = jnp.asarray([g == "AF" for g in st.base.topology.ligament_groups], float)
     p0 = Se.zero_params(st.base)
 
     def f(a):
         p = dict(p0, E_lin=p0["E_lin"] + a * mask)
-        y = Se.run_outputs(Se.perturb(m, p), s, opts, jnp.asarray(st.weights[0]), jnp.asarray(st.axes[0]),
-                           st.signs[0])
-        return y[:2]
+        return Se.run_outputs(Se.perturb(m, p), s, opts, jnp.asarray(st.weights[0]), jnp.asarray(st.axes[0]),
+                              st.signs[0])
 
     ad = np.asarray(jax.jit(jax.jacrev(f))(0.0))
     fj = jax.jit(f)
-    h = 3e-4
-    fd = (np.asarray(fj(h)) - np.asarray(fj(-h))) / (2 * h)
-    np.testing.assert_allclose(ad, fd, rtol=1e-5)
+    h = 3e-3
+    v = {k: np.asarray(fj(k * h)) for k in (-2, -1, 1, 2)}
+    fd = (8 * (v[1] - v[-1]) - (v[2] - v[-2])) / (12 * h)
+    print("reverse mode", ad, "\ncentral differences", fd)
+    assert np.all(np.abs(ad[:8]) > 1e-4)  # every share and the peak angle and velocity depend on AF
+    np.testing.assert_allclose(ad, fd, rtol=1e-5, atol=0)

@@ -13,7 +13,7 @@ Two layers:
   shape ``(n_muscles,)`` or broadcastable), path length ``lMT`` and lengthening speed ``vMT`` and
   activation: the rigid tendon (``rigid_tendon_force``), and the compliant tendon in OpenSim's
   ``explicit`` mode with the normalised tendon force ``fT`` as the state
-  (``compliant_tendon_force``, ``compliant_tendon_state_derivative``) and its initial equilibrium
+  (``compliant_tendon``: forces and d fT / dt) and its initial equilibrium
   (``compliant_tendon_equilibrium``, as ``computeInitialFiberEquilibrium``).
 
 Everything is elementwise, so the functions take arrays of any common shape, or scalars under
@@ -49,8 +49,7 @@ __all__ = [
     "cos_pennation_angle",
     "pennation_angle",
     "rigid_tendon_force",
-    "compliant_tendon_force",
-    "compliant_tendon_state_derivative",
+    "compliant_tendon",
     "compliant_tendon_equilibrium_residual",
     "compliant_tendon_equilibrium",
 ]
@@ -297,7 +296,7 @@ class MuscleForces(eqx.Module):
     (elastic plus damping, OpenSim's ``getPassiveFiberForceAlongTendon``). With a rigid tendon
     ``total = active + passive``; in the explicit compliant mode ``total = F0 fT``, which differs
     from ``active + passive`` by the damping force along the tendon (see
-    ``compliant_tendon_force``).
+    ``compliant_tendon``).
     """
 
     total: Array  # N, tendon force along the path (pulls the attachments together)
@@ -365,10 +364,48 @@ def rigid_tendon_force(
     )
 
 
-def _compliant_explicit(
-    F0, l_opt, l_ts, alpha0, vmax, lMT, vMT, activation, fT, fiber_damping, passive_strain,
-    tendon_strain, width_scale,
-):
+def compliant_tendon(
+    F0: Scalars,
+    l_opt: Scalars,
+    l_ts: Scalars,
+    alpha0: Scalars,
+    vmax: Scalars,
+    lMT: Scalars,
+    vMT: Scalars,
+    activation: Scalars,
+    fT: Scalars,
+    fiber_damping: Scalars = 0.0,
+    passive_strain: Scalars = PASSIVE_STRAIN,
+    tendon_strain: Scalars = TENDON_STRAIN,
+    width_scale: float = 1.0,
+) -> tuple[MuscleForces, Array]:
+    """Forces of a compliant-tendon muscle in OpenSim's explicit mode, state fT, and d fT / dt.
+
+    l_T = l_ts f_T^-1(fT); l_M,along = l_MT - l_T; l_M = sqrt(l_M,along^2 + w^2);
+    cos(alpha) = l_M,along / l_M; f_V = (fT / cos(alpha) - f_PE) / (a f_L);
+    vM_norm = f_V^-1(f_V); v_M = vM_norm vmax l_opt; tendon force F_T = F0 fT;
+    v_T = v_MT - v_M / cos(alpha), d fT/dt = (v_T / l_ts) f_T'(l_T / l_ts),
+    f_T' = c1 kT exp(kT (lT_norm - c2)).
+
+    ``active`` = F0 a f_L f_V cos(alpha) and ``passive`` = F0 (f_PE + beta vM_norm) cos(alpha).
+    As in OpenSim, the damping term is left out of the force-velocity inversion, so with
+    beta != 0 the fibre force along the tendon differs from F_T by F0 beta vM_norm cos(alpha).
+
+    Args:
+        F0, l_opt, l_ts, alpha0, vmax, lMT, vMT, activation: as in ``rigid_tendon_force``.
+        fT: normalised tendon force, the state (1).
+        fiber_damping: beta (1); does not enter d fT / dt.
+        passive_strain: passive fibre strain at one normalised force (1).
+        tendon_strain: tendon strain at one normalised force (1).
+        width_scale: active force-length width scale (1).
+
+    Returns:
+        ``(MuscleForces, d fT / dt)``: ``total`` = F0 fT (N); the rate in 1/s.
+
+    Reference: ``DeGrooteFregly2016Muscle::calcMuscleLengthInfoHelper``,
+    ``calcFiberVelocityInfoHelper`` (explicit branch), ``calcMuscleDynamicsInfoHelper``,
+    ``computeStateVariableDerivatives`` (.cpp).
+    """
     # calcMuscleLengthInfoHelper with the tendon length from the state fT.
     lT_norm = tendon_force_length_inverse(fT, tendon_strain)
     w = fiber_width(l_opt, alpha0)
@@ -377,7 +414,7 @@ def _compliant_explicit(
     fL = active_force_length(lM_norm, width_scale)
     fPE = passive_force_length(lM_norm, passive_strain)
     # calcFiberVelocityInfoHelper, explicit branch: invert f_V for the fibre force fT / cos(alpha).
-    # OpenSim leaves the damping term out of this inversion (see compliant_tendon_force).
+    # OpenSim leaves the damping term out of this inversion (see compliant_tendon).
     fV = _safe_div(_safe_div(fT, cos_a) - fPE, activation * fL)
     vM_norm = force_velocity_inverse(fV)
     vM = vM_norm * (vmax * l_opt)
@@ -396,106 +433,6 @@ def _compliant_explicit(
         pennation_angle=pennation_angle(lM, w),
     )
     return forces, dfT_dt
-
-
-def compliant_tendon_force(
-    F0: Scalars,
-    l_opt: Scalars,
-    l_ts: Scalars,
-    alpha0: Scalars,
-    vmax: Scalars,
-    lMT: Scalars,
-    vMT: Scalars,
-    activation: Scalars,
-    fT: Scalars,
-    fiber_damping: Scalars = 0.0,
-    passive_strain: Scalars = PASSIVE_STRAIN,
-    tendon_strain: Scalars = TENDON_STRAIN,
-    width_scale: float = 1.0,
-) -> MuscleForces:
-    """Forces of a compliant-tendon muscle in OpenSim's explicit mode, state fT.
-
-    l_T = l_ts f_T^-1(fT); l_M,along = l_MT - l_T; l_M = sqrt(l_M,along^2 + w^2);
-    cos(alpha) = l_M,along / l_M; f_V = (fT / cos(alpha) - f_PE) / (a f_L);
-    vM_norm = f_V^-1(f_V); v_M = vM_norm vmax l_opt; tendon force F_T = F0 fT.
-
-    ``active`` = F0 a f_L f_V cos(alpha) and ``passive`` = F0 (f_PE + beta vM_norm) cos(alpha).
-    As in OpenSim, the damping term is left out of the force-velocity inversion, so with
-    beta != 0 the fibre force along the tendon differs from F_T by F0 beta vM_norm cos(alpha).
-
-    Args:
-        F0, l_opt, l_ts, alpha0, vmax, lMT, vMT, activation: as in ``rigid_tendon_force``.
-        fT: normalised tendon force, the state (1).
-        fiber_damping: beta (1).
-        passive_strain: passive fibre strain at one normalised force (1).
-        tendon_strain: tendon strain at one normalised force (1).
-        width_scale: active force-length width scale (1).
-
-    Returns:
-        ``MuscleForces`` (``total`` = F0 fT).
-
-    Reference: ``DeGrooteFregly2016Muscle::calcMuscleLengthInfoHelper``,
-    ``calcFiberVelocityInfoHelper`` (explicit branch), ``calcMuscleDynamicsInfoHelper`` (.cpp).
-    """
-    return _compliant_explicit(
-        F0, l_opt, l_ts, alpha0, vmax, lMT, vMT, activation, fT, fiber_damping, passive_strain,
-        tendon_strain, width_scale,
-    )[0]
-
-
-def compliant_tendon(
-    F0: Scalars,
-    l_opt: Scalars,
-    l_ts: Scalars,
-    alpha0: Scalars,
-    vmax: Scalars,
-    lMT: Scalars,
-    vMT: Scalars,
-    activation: Scalars,
-    fT: Scalars,
-    fiber_damping: Scalars = 0.0,
-    passive_strain: Scalars = PASSIVE_STRAIN,
-    tendon_strain: Scalars = TENDON_STRAIN,
-    width_scale: float = 1.0,
-) -> tuple[MuscleForces, Array]:
-    """``(compliant_tendon_force(...), compliant_tendon_state_derivative(...))`` in one evaluation."""
-    return _compliant_explicit(
-        F0, l_opt, l_ts, alpha0, vmax, lMT, vMT, activation, fT, fiber_damping, passive_strain,
-        tendon_strain, width_scale,
-    )
-
-
-def compliant_tendon_state_derivative(
-    F0: Scalars,
-    l_opt: Scalars,
-    l_ts: Scalars,
-    alpha0: Scalars,
-    vmax: Scalars,
-    lMT: Scalars,
-    vMT: Scalars,
-    activation: Scalars,
-    fT: Scalars,
-    fiber_damping: Scalars = 0.0,
-    passive_strain: Scalars = PASSIVE_STRAIN,
-    tendon_strain: Scalars = TENDON_STRAIN,
-    width_scale: float = 1.0,
-) -> Array:
-    """d fT / dt of the explicit compliant-tendon muscle, 1/s.
-
-    With v_M from ``compliant_tendon_force``: v_T = v_MT - v_M / cos(alpha),
-    d fT/dt = (v_T / l_ts) f_T'(l_T / l_ts), f_T' = c1 kT exp(kT (lT_norm - c2)).
-
-    Args: as ``compliant_tendon_force`` (``F0`` and ``fiber_damping`` do not enter).
-
-    Returns:
-        d fT / dt (1/s).
-
-    Reference: ``DeGrooteFregly2016Muscle::computeStateVariableDerivatives`` (.cpp).
-    """
-    return _compliant_explicit(
-        F0, l_opt, l_ts, alpha0, vmax, lMT, vMT, activation, fT, fiber_damping, passive_strain,
-        tendon_strain, width_scale,
-    )[1]
 
 
 def compliant_tendon_equilibrium_residual(
@@ -569,7 +506,7 @@ def compliant_tendon_equilibrium(
         l_opt, l_ts, alpha0, vmax: muscle parameters (m, m, rad, l_opt/s).
         lMT, vMT: path length (m) and lengthening speed (m/s).
         activation: a (1).
-        fiber_damping, passive_strain, tendon_strain, width_scale: as ``compliant_tendon_force``.
+        fiber_damping, passive_strain, tendon_strain, width_scale: as ``compliant_tendon``.
 
     Returns:
         ``Equilibrium``: ``fT``, its ``residual`` and ``bracketed`` (where False, r(0) and r(5)
