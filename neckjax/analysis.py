@@ -68,9 +68,9 @@ REFERENCE_JOINT = "auxt1jnt"  # the reference point of the moments: this joint's
 
 
 def rigid_chain_moment_arms(topology, kin, P):
-    """dl/dtheta of every muscle and ligament, and the moments about ``P`` of gravity and the
-    external load, for a rigid rotation of the moving chain (every body but the torso, body 0)
-    about each ground axis through ``P`` (eq. 10 with the whole neck carried by the head).
+    """dl/dtheta of every muscle and ligament, and the levers about ``P`` of the mass centres, for
+    a rigid rotation of the moving chain (every body but the torso, body 0) about each ground axis
+    through ``P`` (eq. 10 with the whole neck carried by the head).
 
     A point x on the chain moves by n x (x - P) per unit rotation about n, so a straight segment
     along unit d lengthens by n . ((x_b - P) - (x_a - P)) x d: the moment arms are cross products,

@@ -414,7 +414,7 @@ def compliant_tendon(
     fL = active_force_length(lM_norm, width_scale)
     fPE = passive_force_length(lM_norm, passive_strain)
     # calcFiberVelocityInfoHelper, explicit branch: invert f_V for the fibre force fT / cos(alpha).
-    # OpenSim leaves the damping term out of this inversion (see compliant_tendon).
+    # OpenSim leaves the damping term out of this inversion (see the docstring).
     fV = _safe_div(_safe_div(fT, cos_a) - fPE, activation * fL)
     vM_norm = force_velocity_inverse(fV)
     vM = vM_norm * (vmax * l_opt)
