@@ -140,6 +140,22 @@ def scenarios(base: Model, runs: list[Run]) -> Scenario:
     return stack(out)
 
 
+def _integrate_sets(models, scenarios, options, runs):
+    """The mild impacts as one vmapped batch and the football impacts as another (a batch steps
+    every run as often as its slowest one, and the football runs need several times the steps);
+    the trajectories come back in the order of ``runs``."""
+    sets = [[k for k, r in enumerate(runs) if r.condition not in FOOTBALL_CONDITIONS],
+            [k for k, r in enumerate(runs) if r.condition in FOOTBALL_CONDITIONS]]
+    sets = [np.asarray(ix) for ix in sets if ix]
+    parts = []
+    for ix in sets:
+        take = lambda x, ix=ix: x[ix]  # noqa: E731
+        parts.append(jax.device_get(simulate_batch(jax.tree.map(take, models), jax.tree.map(take, scenarios), options,
+                                                   model_batched=True)))
+    order = np.argsort(np.concatenate(sets))
+    return jax.tree.map(lambda *x: np.concatenate(x)[order], *parts)
+
+
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
               log=print, moment_arms: str = "rigid"):
     """Build, integrate (one vmapped batch) and analyse the whole study. Returns a dict of results.
@@ -151,11 +167,11 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     log(f"building {len(cohort.subjects)} subject models and activation sets...")
     runs, models, activations = build_runs(base, cohort, strength_reference, log=log)
     t_build = time.perf_counter() - t0
-    log(f"integrating {len(runs)} runs as one batch ({options.muscles} muscles, 80 ligaments)...")
+    log(f"integrating {len(runs)} runs as two batches, mild and football ({options.muscles} muscles, 80 ligaments)...")
     sc = scenarios(base, runs)
     mstack = stack([scale_model(m, {}) for m in models])
     t1 = time.perf_counter()
-    traj = jax.device_get(simulate_batch(mstack, sc, options, model_batched=True))
+    traj = _integrate_sets(mstack, sc, options, runs)
     t_sim = time.perf_counter() - t1
     failed = [f"{r.subject}/{r.condition}" for r, code in zip(runs, traj.result) if code != 0]
     if failed:

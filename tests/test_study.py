@@ -73,14 +73,23 @@ def test_eq10_moment_arms_agree_with_autodiff_along_the_run(one_subject):
         sk = {key: v[k] for key, v in res["samples"].items()}
         r = analyse_run(res["t"], sk, run, res["topology"], onset=float(run.load_t[0]), moment_arms="along-run")
         L = sk["muscle_length"]
-        dth = np.gradient(r["theta"])
+        dth = _diff4(r["theta"])
         ok = np.abs(r["theta_dot"]) > 0.3 * np.abs(r["theta_dot"]).max()
-        fd = -(np.gradient(L, axis=0) / dth[:, None])[ok]
+        ok[:2] = ok[-2:] = False
+        fd = -(_diff4(L)[ok] / dth[ok, None])
         ad = r["ma_muscle"][ok]
         scale = np.abs(ad).max()
         worst = max(worst, np.abs(fd - ad).max() / scale)
     print("worst eq.10 vs autodiff disagreement (relative to the largest moment arm):", worst)
-    assert worst < 2e-2  # the central differences of 1 kHz samples (second order) limit it
+    assert worst < 1e-2  # fourth-order differences of 1 kHz samples limit it (measured 4.1e-3)
+
+
+def _diff4(x):
+    """Fourth-order central differences along the first axis, per sample (the two samples at each
+    end are left at 0; callers exclude them)."""
+    d = np.zeros_like(x)
+    d[2:-2] = (-x[4:] + 8 * x[3:-1] - 8 * x[1:-3] + x[:-4]) / 12
+    return d
 
 
 def test_rigid_moment_arms_are_autodiff_derivatives_of_length(one_subject):
