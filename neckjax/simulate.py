@@ -14,6 +14,7 @@ call. Solver failures are returned per run (``Trajectory.result``), never raised
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import diffrax
@@ -26,6 +27,7 @@ from jaxtyping import Array, Float
 from . import dynamics
 from . import forces as F
 from . import kinematics as K
+from . import replay
 from . import torso as torso_lib
 from .forces import muscle as muscle_law
 from .forces.ligament import ligament_force
@@ -34,6 +36,7 @@ from .spatial import safe_norm
 from .torso import TorsoMotion, base_motion
 
 MUSCLE_MODES = ("none", "rigid", "compliant")
+ADJOINTS = ("replay", "checkpoint")
 MAX_CONTRACTION_VELOCITY = 10.0  # l_opt/s, as DeGrooteFregly2016Muscle.replaceMuscles sets it
 
 
@@ -56,6 +59,10 @@ class Options:
         solver: "tsit5" (default), "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
         dt0: first step (s). Explicit rather than diffrax's estimate, whose trial evaluation put
             NaNs into reverse-mode gradients; 1e-5 s is below this model's stability limit.
+        adjoint: how reverse mode goes through the solver: "replay" (default; the accepted steps
+            only, ``neckjax.replay``) or "checkpoint" (diffrax's ``RecursiveCheckpointAdjoint``
+            with every step stored). Both give the derivative of the same discrete solution;
+            "replay" needs an explicit solver (with "kvaerno5" the checkpointed adjoint is used).
     """
 
     muscles: str = "rigid"
@@ -73,6 +80,7 @@ class Options:
     max_steps: int = 30_000
     solver: str = "tsit5"
     dt0: float = 1e-5
+    adjoint: str = "replay"
 
     def __post_init__(self):
         if self.muscles not in MUSCLE_MODES:
@@ -83,6 +91,8 @@ class Options:
             raise ValueError(f"log_base must be e or 10, got {self.log_base!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {tuple(SOLVERS)}, got {self.solver!r}")
+        if self.adjoint not in ADJOINTS:
+            raise ValueError(f"adjoint must be one of {ADJOINTS}, got {self.adjoint!r}")
 
 
 class State(eqx.Module):
@@ -351,25 +361,37 @@ SOLVERS = {"tsit5": diffrax.Tsit5, "dopri8": diffrax.Dopri8, "dopri5": diffrax.D
            "kvaerno5": diffrax.Kvaerno5}
 
 
-def _solve(model: Model, scenario: Scenario, options: Options):
+def _diffeqsolve(model: Model, scenario: Scenario, saveat: diffrax.SaveAt, options: Options):
     y0 = initial_state(model, options, scenario)
-    term = diffrax.ODETerm(vector_field)
-    solver = SOLVERS[options.solver]()
-    controller = diffrax.PIDController(rtol=options.rtol, atol=options.atol)
-    sol = diffrax.diffeqsolve(
-        term, solver, t0=scenario.ts[0], t1=scenario.ts[-1], dt0=options.dt0, y0=y0,
-        args=(model, scenario, options), saveat=diffrax.SaveAt(ts=scenario.ts),
-        stepsize_controller=controller, max_steps=options.max_steps, throw=False,
-        # Reverse mode stores every step (checkpoints = max_steps): recomputing the forward pass
-        # from sparse checkpoints rounds differently, flips accept/reject decisions of this
-        # stability-limited solve, and the adjoint then no longer matches the forward solution
-        # (measured: 1-11 % gradient errors). Forward-only runs are unaffected.
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(vector_field), SOLVERS[options.solver](), t0=scenario.ts[0], t1=scenario.ts[-1],
+        dt0=options.dt0, y0=y0, args=(model, scenario, options), saveat=saveat,
+        stepsize_controller=diffrax.PIDController(rtol=options.rtol, atol=options.atol),
+        max_steps=options.max_steps, throw=False,
+        # Reverse mode through diffrax's own adjoint stores every step (checkpoints = max_steps):
+        # recomputing the forward pass from sparse checkpoints rounds differently, flips
+        # accept/reject decisions of this stability-limited solve, and the adjoint then no longer
+        # matches the forward solution (measured: 1-11 % gradient errors).
         adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=options.max_steps))
-    ys = sol.ys
-    code = jnp.where(sol.result == diffrax.RESULTS.successful, 0,
-                     jnp.where(sol.result == diffrax.RESULTS.max_steps_reached, 1, 2))
-    return Trajectory(ts=sol.ts, q=ys.q, u=ys.u, fiber=ys.fiber, result=code, num_steps=sol.stats["num_steps"],
+
+
+def _solve(model: Model, scenario: Scenario, options: Options):
+    solver = SOLVERS[options.solver]()
+    if options.adjoint == "replay" and isinstance(solver, diffrax.AbstractERK):
+        ts, ys, result, stats = replay.replay_solve(
+            (model, scenario), solve=functools.partial(_diffeqsolve, options=options), vector_field=vector_field,
+            initial=functools.partial(_initial, options=options), solver=solver, args_extra=options)
+    else:
+        sol = _diffeqsolve(model, scenario, diffrax.SaveAt(ts=scenario.ts), options)
+        ts, ys, result, stats = sol.ts, sol.ys, sol.result, sol.stats
+    code = jnp.where(result == diffrax.RESULTS.successful, 0,
+                     jnp.where(result == diffrax.RESULTS.max_steps_reached, 1, 2))
+    return Trajectory(ts=ts, q=ys.q, u=ys.u, fiber=ys.fiber, result=code, num_steps=stats["num_steps"],
                       torso=ys.torso)
+
+
+def _initial(model, scenario, options):
+    return initial_state(model, options, scenario)
 
 
 @eqx.filter_jit

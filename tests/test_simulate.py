@@ -119,3 +119,46 @@ def test_trajectory_gradients_equal_finite_differences(model):
     fd = np.array([(loss(x0.at[i].set(h)) - loss(x0.at[i].set(-h))) / (2 * h) for i in range(len(keys))])
     print("grad", g, "fd", fd)
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+
+
+@pytest.mark.parametrize("muscles", ["rigid", "compliant"])
+def test_replayed_steps_give_the_checkpointed_gradient(model, muscles):
+    """The default adjoint (``neckjax.replay``: the accepted steps pulled back one by one) against
+    diffrax's RecursiveCheckpointAdjoint: d loss / d (ligament and muscle factors, initial angles,
+    load samples, activations) through a 60 ms impact with ligaments, float64, within 1e-10
+    relative to the largest component (both are the derivative of the same discrete solution;
+    measured: a few 1e-15). Compliant tendons also carry the fibre state and its equilibrium
+    initial value."""
+    spec = json.loads((DATA / "twin" / f"{muscles}_posterior.json").read_text())
+    spec["model"].update(ligaments=True, bushings=False)
+    spec["t_end"], spec["output_dt"] = 0.06, 0.002
+    n = sum(t <= 0.06 for t in spec["load"]["t"])
+    spec["load"]["t"], spec["load"]["force"] = spec["load"]["t"][:n], spec["load"]["force"][:n]
+    sc, opt, _ = build_scenario(model, spec)
+    keys = ("m_rate", "E_lin:AF", "F0:SCM", "E_toe:CL")
+    x = (jnp.zeros(len(keys)), sc.q0, sc.load_force, sc.activation)
+
+    def loss(opt):
+        def f(log_f, q0, force, activation):
+            s = eqx.tree_at(lambda s: (s.q0, s.load_force, s.activation), sc, (q0, force, activation))
+            tr = simulate(scale_model(model, dict(zip(keys, jnp.exp(log_f)))), s, opt)
+            return jnp.sum(tr.q ** 2) + 1e-3 * jnp.sum(tr.u ** 2) + jnp.sum(tr.fiber ** 2)
+        return f
+
+    grads = {a: jax.jit(jax.grad(loss(dataclasses.replace(opt, adjoint=a)), argnums=(0, 1, 2, 3)))(*x)
+             for a in ("checkpoint", "replay")}
+    for gc, gr in zip(grads["checkpoint"], grads["replay"]):
+        gc, gr = np.asarray(gc), np.asarray(gr)
+        assert np.abs(gc).max() > 0
+        print(np.abs(gr - gc).max() / np.abs(gc).max())
+        np.testing.assert_allclose(gr, gc, rtol=0, atol=1e-10 * np.abs(gc).max())
+
+
+def test_replay_refuses_gradients_with_respect_to_output_times(model):
+    spec = json.loads((DATA / "twin" / "rigid_posterior.json").read_text())
+    spec["t_end"], spec["output_dt"] = 0.035, 0.005
+    n = sum(t <= 0.035 for t in spec["load"]["t"])
+    spec["load"]["t"], spec["load"]["force"] = spec["load"]["t"][:n], spec["load"]["force"][:n]
+    sc, opt, _ = build_scenario(model, spec)
+    with pytest.raises(ValueError, match="output times"):
+        jax.grad(lambda ts: simulate(model, eqx.tree_at(lambda s: s.ts, sc, ts), opt).q.sum())(sc.ts)
