@@ -4,6 +4,7 @@
     python benchmarks/bench_sweep.py precision [--n 8]
     python benchmarks/bench_sweep.py opensim [--n 40] [--procs 2]
     python benchmarks/bench_sweep.py commands          # first and cached CLI calls, process start to files
+    python benchmarks/bench_sweep.py throughput [--points 69] [--t-end 0.1]   # one sweep of thousands
 
 Impacts are the study's (embedded synthetic cohort, subject models, activation sets and loads;
 rigid tendons, 80 rate-dependent ligaments; :func:`neckjax.sweep.make_plan`). Results go to
@@ -241,6 +242,36 @@ def commands(a):
     save("commands", res)
 
 
+def throughput(a):
+    """One sweep of thousands of impacts through the command (2 host devices): wall, impacts/s, chunks."""
+    import shutil
+    import tempfile
+
+    import numpy as np
+    import pandas as pd
+
+    out = Path(tempfile.mkdtemp(prefix="neckjax-throughput-"))
+    m_rate = [float(x) for x in np.round(np.linspace(0.5, 2.0, a.points // 3), 4)]
+    spec = {"cohort": "default", "t_end": a.t_end, "scale": {"grid": {"m_rate": m_rate, "E_lin": [0.85, 1.0, 1.15]}}}
+    (out / "spec.json").write_text(json.dumps(spec))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               NECKJAX_COMPILATION_CACHE=str(out / "cache"))
+    res = {"machine": machine(), "load_before": load(), "spec": spec}
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "neckjax", "sweep", str(out / "spec.json"), "--out", str(out / "s")],
+                       env=env, cwd=REPO, capture_output=True, text=True)
+    res["wall_s"] = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    table = pd.read_csv(out / "s" / "results.csv")
+    timing = pd.read_csv(out / "s" / "timing.csv")
+    res.update(impacts=len(table), failed=int((table["status"] != 0).sum()), impacts_per_s=len(table) / res["wall_s"],
+               steps_mean=float(table["solver_steps"].mean()), steps_max=int(table["solver_steps"].max()),
+               timing=timing.to_dict("list"), log_tail=r.stderr.strip().splitlines()[-3:])
+    print(json.dumps({k: v for k, v in res.items() if k != "timing"}), flush=True)
+    shutil.rmtree(out, ignore_errors=True)
+    save("throughput", res)
+
+
 def resume(a):
     """A sweep run whole, and the same sweep killed (SIGKILL) half-way and resumed: equal tables?"""
     import shutil
@@ -319,6 +350,10 @@ def main(argv=None):
     s.set_defaults(func=opensim)
     s = sub.add_parser("commands")
     s.set_defaults(func=commands)
+    s = sub.add_parser("throughput")
+    s.add_argument("--points", type=int, default=69, help="scale points (x 60 impacts each; 69 -> 4140)")
+    s.add_argument("--t-end", type=float, default=0.1)
+    s.set_defaults(func=throughput)
     s = sub.add_parser("resume")
     s.add_argument("--dir", default=None, help="work directory (default: a new temporary one)")
     s.add_argument("--t-end", type=float, default=0.1)
