@@ -253,7 +253,8 @@ def _strong(tree):
 
 
 def make_step(problem: Problem, settings: FitSettings):
-    """jit-compiled step(z, state) -> (z_new, state_new, loss(z), grad(z))."""
+    """jit-compiled step(z, state) -> (z_new, state_new, loss(z), grad(z), evaluations): the last is the
+    number of value-and-gradient evaluations the step's update made (L-BFGS: its line search's trials)."""
     import equinox as eqx
     import jax
     import optax
@@ -266,12 +267,15 @@ def make_step(problem: Problem, settings: FitSettings):
         def step(z, state):
             value, grad = vg(z, state=state)
             updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=f)
-            return optax.apply_updates(z, updates), _strong(state), value, grad
+            # the line search's trials; a start's first step also evaluates at z (later steps reuse
+            # the value and gradient the previous line search computed there)
+            n_eval = optax.tree_utils.tree_get(state, "num_linesearch_steps")
+            return optax.apply_updates(z, updates), _strong(state), value, grad, n_eval
     else:
         def step(z, state):
             value, grad = jax.value_and_grad(f)(z)
             updates, state = opt.update(grad, state, z)
-            return optax.apply_updates(z, updates), _strong(state), value, grad
+            return optax.apply_updates(z, updates), _strong(state), value, grad, 1
 
     init = lambda z: _strong(opt.init(z))  # noqa: E731
     return eqx.filter_jit(step), init, eqx.filter_jit(jax.value_and_grad(f))
@@ -351,11 +355,12 @@ def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None,
         s = ck["start"]
         z, state = jnp.asarray(ck["z"], dtype), ck["state"]
         t0 = time.perf_counter()
-        z_new, state_new, value, grad = step(z, state)
+        z_new, state_new, value, grad, n_eval = step(z, state)
         value, gnorm = float(value), float(jnp.linalg.norm(grad))
         dt = time.perf_counter() - t0
         fac = np.asarray(factors_of(z, settings))
         row = {"start": s, "step": ck["step"], "loss": value, "grad_norm": gnorm, "step_s": dt,
+               "evaluations": int(n_eval) + (ck["step"] == 0 and settings.optimizer == "lbfgs"),
                **{f"factor[{k}]": float(v) for k, v in zip(problem.keys, fac)}}
         history.append(row)
         if np.isfinite(value) and value < ck["best_loss"]:
