@@ -121,7 +121,7 @@ def test_trajectory_gradients_equal_finite_differences(model):
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
 
 
-@pytest.mark.parametrize("muscles", ["rigid", "compliant"])
+@pytest.mark.parametrize("muscles", ["rigid", pytest.param("compliant", marks=pytest.mark.slow)])
 def test_replayed_steps_give_the_checkpointed_gradient(model, muscles):
     """The default adjoint (``neckjax.replay``: the accepted steps pulled back one by one) against
     diffrax's RecursiveCheckpointAdjoint: d loss / d (ligament and muscle factors, initial angles,
