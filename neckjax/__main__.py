@@ -1,6 +1,30 @@
 """``python -m neckjax <command>``; see ``python -m neckjax --help``."""
 
-from .cli import main
+import os
+import sys
+
+
+def sweep_host_devices(argv, environ, cores=None):
+    """XLA_FLAGS for ``sweep``: one host CPU device per core unless the user chose a count.
+
+    ``sweep`` shards its chunks over ``jax.devices()``; on a CPU one device per core is about twice
+    one device whose threads share the cores (benchmarks/RESULTS.md). The flag must be set before
+    JAX starts, so it is set here, in a fresh process, and only for a single-process sweep.
+    Returns the new XLA_FLAGS, or None to leave the environment as it is.
+    """
+    flags = environ.get("XLA_FLAGS", "")
+    if not argv or argv[0] != "sweep" or "--coordinator" in argv or "xla_force_host_platform_device_count" in flags:
+        return None
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return None if cores < 2 else f"{flags} --xla_force_host_platform_device_count={cores}".strip()
+
 
 if __name__ == "__main__":
+    _flags = sweep_host_devices(sys.argv[1:], os.environ)
+    if _flags is not None:
+        os.environ["XLA_FLAGS"] = _flags
+
+    from .cli import main
+
     raise SystemExit(main())

@@ -114,3 +114,18 @@ def test_cli_spec_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert msg in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o" / "results.csv").exists()
+
+
+def test_sweep_command_makes_one_host_device_per_core():
+    """`python -m neckjax sweep` sets one host device per core unless XLA_FLAGS has a count, or the
+    sweep is multi-process, or another command runs."""
+    from neckjax.__main__ import sweep_host_devices
+
+    flag = "--xla_force_host_platform_device_count"
+    assert sweep_host_devices(["sweep", "s.json", "--out", "d"], {}, cores=4) == f"{flag}=4"
+    assert sweep_host_devices(["sweep", "s.json"], {"XLA_FLAGS": "--xla_dump_to=x"}, cores=2) == \
+        f"--xla_dump_to=x {flag}=2"
+    assert sweep_host_devices(["sweep", "s.json"], {"XLA_FLAGS": f"{flag}=1"}, cores=4) is None
+    assert sweep_host_devices(["sweep", "s.json", "--coordinator", "h:1"], {}, cores=4) is None
+    assert sweep_host_devices(["study", "--out", "d"], {}, cores=4) is None
+    assert sweep_host_devices(["sweep", "s.json"], {}, cores=1) is None
