@@ -4,7 +4,7 @@
 relaxed and cocontracted activation sets, the four mild impacts (sagittal extension and coronal
 lateral flexion x relaxed and cocontracted; 30 ms zero-force pre-load, then 300 ms) and the two
 football impacts (15 ms half-sine, 2000 N peak at the head mass centre, cocontracted), integrates
-all of them as one vmapped batch, and analyses every run (:mod:`neckjax.analysis`).
+the mild and the football impacts as two vmapped batches, and analyses every run (:mod:`neckjax.analysis`).
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ def _integrate_sets(models, scenarios, options, runs):
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
               log=print, moment_arms: str = "rigid"):
-    """Build, integrate (one vmapped batch) and analyse the whole study. Returns a dict of results.
+    """Build, integrate (two vmapped batches: mild, football) and analyse the whole study. Returns a dict of results.
     ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.analyse_run`)."""
     if moment_arms not in A.MOMENT_ARMS:
         raise ValueError(f"moment_arms must be one of {A.MOMENT_ARMS}, got {moment_arms!r}")
