@@ -127,6 +127,26 @@ class ActivationSolution:
     total: float
 
 
+@eqx.filter_jit
+def _balance_terms(model: Model, ligaments: bool, log_base: float):
+    """(A (n_dof, n_muscles), b (n_dof,)) of the static balance A a + b = 0 at the neutral posture:
+    A the generalized forces of each muscle fully activated, b those of the passive muscles,
+    gravity and (``ligaments``) the ligaments at rest (one compiled call for every subject model
+    of a topology)."""
+    t = model.topology
+    dt = model.joints.axis.dtype
+    q0 = jnp.zeros(t.n_dof, dtype=dt)
+    act, pas = _muscle_generalized_forces(model, q0, jnp.ones(len(t.muscle_names), dtype=dt))
+    b = pas.sum(0) + gravity_generalized_forces(model, q0)
+    if ligaments and t.ligament_names:
+        L = model.ligaments
+        length = K.ligament_lengths(model, q0)
+        F = ligament_force(length, jnp.zeros_like(length), L.rest_length, L.area, L.toe_strain, L.E_toe, L.E_lin,
+                           L.m_rate, log_base=log_base)
+        b = b + K.ligament_moment_arms(model, q0).T @ F
+    return act.T, b
+
+
 def estimate_activations(model: Model, state: str, ligaments: bool = True, log_base: float = np.e) -> ActivationSolution:
     """Static-balance activations at the neutral posture (linear program, scipy HiGHS).
 
@@ -139,18 +159,8 @@ def estimate_activations(model: Model, state: str, ligaments: bool = True, log_b
     if state not in SCM_ACTIVATION:
         raise ValueError(f"muscle state must be 'relaxed' or 'cocontracted', got {state!r}")
     t = model.topology
-    dt = model.joints.axis.dtype
-    q0 = jnp.zeros(t.n_dof, dtype=dt)
     n = len(t.muscle_names)
-    act, pas = _muscle_generalized_forces(model, q0, jnp.ones(n, dtype=dt))
-    A = np.asarray(act).T  # (n_dof, n)
-    b = np.asarray(pas.sum(0)) + np.asarray(gravity_generalized_forces(model, q0))
-    if ligaments and t.ligament_names:
-        L = model.ligaments
-        length = K.ligament_lengths(model, q0)
-        F = ligament_force(length, jnp.zeros_like(length), L.rest_length, L.area, L.toe_strain, L.E_toe, L.E_lin,
-                           L.m_rate, log_base=log_base)
-        b = b + np.asarray(K.ligament_moment_arms(model, q0).T @ F)
+    A, b = (np.asarray(x) for x in _balance_terms(model, bool(ligaments), float(log_base)))
     scm = np.array([g == "SCM" for g in t.muscle_groups])
     lo = np.where(scm, SCM_ACTIVATION[state], MIN_ACTIVATION)
     hi = np.where(scm, SCM_ACTIVATION[state], 1.0)

@@ -472,6 +472,54 @@ def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: in
     return compiled, per
 
 
+# --- which impact runs in which lane ---------------------------------------------------------------
+
+def predicted_steps(plan: Plan, indices, seen: dict) -> list:
+    """Solver steps expected of each impact: those of its base run at the nearest scale point
+    already computed (``seen``: (point, run) -> steps), else None."""
+    by_run: dict = {}
+    for (p, r), steps in seen.items():
+        by_run.setdefault(r, []).append((p, steps))
+    out = []
+    for i in indices:
+        p, r = plan.impact(int(i))
+        near = min(by_run.get(r, []), key=lambda ps: (abs(ps[0] - p), ps[0]), default=None)
+        out.append(None if near is None else float(near[1]))
+    return out
+
+
+def lane_order(costs, keys, n_dev: int, lanes: int) -> np.ndarray:
+    """Chunk slot of every lane: ``order[pos]`` = index into the chunk's impacts.
+
+    A vmapped group steps all its lanes until its slowest impact is done, so impacts of similar
+    cost should share a group, and every device should get the same amount of work. ``costs``
+    (predicted solver steps, None where unknown) sort the impacts, most expensive first; without
+    any, ``keys`` (e.g. the condition) gather like impacts together. Groups of ``lanes``
+    consecutive impacts are then handed to the devices, the most expensive group to the least
+    loaded device that still has room (each device holds chunk / n_dev lanes). The order does not
+    change any impact's result: the lanes of a group do not interact, only its width shapes the
+    vectorised code (tested).
+    """
+    n = len(keys)
+    known = [c for c in costs if c is not None]
+    if known:
+        fill = float(np.mean(known))
+        c = np.array([fill if x is None else x for x in costs], dtype=float)
+        first = sorted(range(n), key=lambda j: (-c[j], keys[j], j))
+    else:
+        c = None
+        first = sorted(range(n), key=lambda j: (keys[j], j))
+    groups = [first[g * lanes:(g + 1) * lanes] for g in range(n // lanes)]
+    per_dev = len(groups) // n_dev
+    cost = [max(c[j] for j in g) if c is not None else 1.0 for g in groups]
+    load, slots = [0.0] * n_dev, [[] for _ in range(n_dev)]
+    for g in sorted(range(len(groups)), key=lambda g: (-cost[g], g)):
+        d = min((d for d in range(n_dev) if len(slots[d]) < per_dev), key=lambda d: (load[d], d))
+        slots[d].append(g)
+        load[d] += cost[g]
+    return np.array([j for d in range(n_dev) for g in slots[d] for j in groups[g]], dtype=np.int64)
+
+
 # --- host-side rows -----------------------------------------------------------------------------
 
 def rows_of_chunk(plan: Plan, indices, out, impulses: bool):
@@ -531,6 +579,17 @@ def _done_chunks(out: Path, n_chunks: int, chunk: int, n_impacts: int) -> np.nda
             expect = list(range(k * chunk, min((k + 1) * chunk, n_impacts)))
             done[k] = list(df["impact"]) == expect
     return done
+
+
+def _steps_on_disk(plan: Plan, out: Path, n_chunks: int, done) -> dict:
+    """(point, run) -> solver steps of the impacts of the finished chunks (lane order of a resumed sweep)."""
+    import pandas as pd
+
+    seen = {}
+    for k in np.flatnonzero(done):
+        df = pd.read_csv(_chunk_path(out, int(k)), usecols=["impact", "solver_steps"])
+        seen.update({plan.impact(int(i)): int(st) for i, st in zip(df["impact"], df["solver_steps"])})
+    return seen
 
 
 def _rebuild_table(out: Path, n_chunks: int):
@@ -631,6 +690,7 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
             f"{int(done.sum())} chunk(s) already done")
     timing = []
     computed = 0
+    seen = _steps_on_disk(plan, out, n_chunks, done) if writer else {}  # (point, run) -> solver steps
     t_loop = time.perf_counter()
     done_impacts = sum(min((k + 1) * chunk, n) - k * chunk for k in range(n_chunks) if done[k])
     for k in todo:
@@ -639,11 +699,23 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         tc = time.perf_counter()
         indices = [k * chunk + j for j in range(chunk)]
         real = [i for i in indices if i < n]
-        padded = [i if i < n else real[-1] for i in indices]  # the last chunk repeats its last impact
-        m, s = chunk_inputs(plan, padded, dtype)
+        costs = predicted_steps(plan, real, seen)
+        cheapest = real[min(range(len(real)), key=lambda j: (costs[j] is None, costs[j] or 0.0, -j))]
+        padded = real + [cheapest] * (chunk - len(real))  # the last chunk fills up with its cheapest impact
+        pc = predicted_steps(plan, padded, seen)
+        order = lane_order(pc, [plan.runs[plan.impact(i)[1]].condition for i in padded], n_dev, lanes)
+        if jax.process_count() > 1:  # process 0's order (it alone read the finished chunks' steps)
+            from jax.experimental import multihost_utils
+
+            order = np.asarray(multihost_utils.broadcast_one_to_all(order))
+            padded = [int(i) for i in multihost_utils.broadcast_one_to_all(np.asarray(padded, dtype=np.int64))]
+        m, s = chunk_inputs(plan, [padded[j] for j in order], dtype)
         res = _to_host(compiled(_to_global(m, mesh), _to_global(s, mesh)))
         n_real = len(real)
-        res = jax.tree.map(lambda x, n_real=n_real: np.asarray(x)[:n_real], res)
+        back = np.argsort(order)
+        res = jax.tree.map(lambda x, n_real=n_real: np.asarray(x)[back][:n_real], res)
+        for i, steps in zip(real, res["num_steps"]):
+            seen[plan.impact(i)] = int(steps)
         if writer:
             import pandas as pd
 

@@ -129,3 +129,37 @@ def test_sweep_command_makes_one_host_device_per_core():
     assert sweep_host_devices(["sweep", "s.json", "--coordinator", "h:1"], {}, cores=4) is None
     assert sweep_host_devices(["study", "--out", "d"], {}, cores=4) is None
     assert sweep_host_devices(["sweep", "s.json"], {}, cores=1) is None
+
+
+def test_lane_order_packs_like_impacts_and_balances_devices():
+    # 8 impacts, 2 devices x 2 groups x 2 lanes; costs known: the two dearest share a group, and
+    # the dearest group goes to one device with the cheapest group beside it
+    costs = [100, 5000, 120, 4000, 900, 1000, 130, 110]
+    order = W.lane_order(costs, ["x"] * 8, n_dev=2, lanes=2)
+    assert sorted(order.tolist()) == list(range(8))
+    groups = [sorted(order[g * 2:(g + 1) * 2].tolist()) for g in range(4)]
+    assert [1, 3] in groups and [4, 5] in groups
+    dev = [sum(max(costs[j] for j in groups[g]) for g in (2 * d, 2 * d + 1)) for d in range(2)]
+    assert dev == [5000 + 110, 1000 + 130]  # {5000, 4000} beside the cheapest pair {110, 100}
+    # unknown costs: like keys together, each device the same number of groups
+    order = W.lane_order([None] * 8, list("abababab"), n_dev=2, lanes=2)
+    assert all(len({"abababab"[j] for j in order[g * 2:(g + 1) * 2]}) == 1 for g in range(4))
+    # history: the same base run at the nearest computed scale point
+    plan = W.Plan(base_model=None, options=None, runs=[None, None], points=[{}, {}, {}], scale_keys=())
+    assert W.predicted_steps(plan, [0, 1, 4, 5], {(0, 0): 10, (2, 0): 30, (0, 1): 7}) == [10.0, 7.0, 30.0, 7.0]
+
+
+def test_lane_order_does_not_change_results(model):
+    """The lanes of a group are independent: permuted inputs give the same outputs, bit for bit."""
+    from jax.sharding import Mesh
+
+    spec = small_spec()
+    plan = W.make_plan(model, spec, log=lambda *a: None)
+    mesh = Mesh(np.array(jax.devices()[:1]), ("batch",))
+    compiled, _ = W.compile_chunk(plan, 4, jnp.float64, mesh, False, 2)
+    run = lambda idx: jax.device_get(compiled(*W.chunk_inputs(plan, idx, jnp.float64)))  # noqa: E731
+    a, b = run([0, 1, 2, 3]), run([3, 0, 1, 2])
+    back = np.argsort([3, 0, 1, 2])
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        assert np.array_equal(np.asarray(x), np.asarray(y)[back])
+    assert len({int(s) for s in a["num_steps"]}) > 1  # the four impacts differ
