@@ -21,7 +21,7 @@ from . import analysis as A
 from . import cohort as C
 from .cohort_io import Cohort
 from .model import Model, scale_model
-from .simulate import Options, Scenario, simulate_batch, stack
+from .simulate import Options, Scenario, Trajectory, simulate_batch, stack
 
 PRELOAD_S = 0.03  # zero-force pre-load (s)
 DURATION_S = 0.30  # simulated after the pre-load (s)
@@ -147,13 +147,23 @@ def _integrate_sets(models, scenarios, options, runs):
     sets = [[k for k, r in enumerate(runs) if r.condition not in FOOTBALL_CONDITIONS],
             [k for k, r in enumerate(runs) if r.condition in FOOTBALL_CONDITIONS]]
     sets = [np.asarray(ix) for ix in sets if ix]
+    from .executables import compile_cached
+
+    def batch(m, s):  # plain containers out: the program is kept on disk (neckjax.executables)
+        tr = simulate_batch(m, s, options, model_batched=True)
+        return {f: getattr(tr, f) for f in _TRAJECTORY_FIELDS}
+
     parts = []
     for ix in sets:
         take = lambda x, ix=ix: x[ix]  # noqa: E731
-        parts.append(jax.device_get(simulate_batch(jax.tree.map(take, models), jax.tree.map(take, scenarios), options,
-                                                   model_batched=True)))
+        args = (jax.tree.map(take, models), jax.tree.map(take, scenarios))
+        program = compile_cached(batch, args, f"study batch|{options!r}", jax.devices()[:1])
+        parts.append(Trajectory(**jax.device_get(program(*args))))
     order = np.argsort(np.concatenate(sets))
     return jax.tree.map(lambda *x: np.concatenate(x)[order], *parts)
+
+
+_TRAJECTORY_FIELDS = ("ts", "q", "u", "fiber", "result", "num_steps")
 
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",

@@ -458,8 +458,12 @@ def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: in
     key = (plan.options, tuple(d.id for d in mesh.devices.flat), impulses, ts.tobytes(), ts.dtype.str, chunk, lanes,
            np.dtype(dtype).str, jax.tree.structure((m, s)), tuple(x.shape for x in jax.tree.leaves((m, s))))
     if key not in _COMPILED:
+        from .executables import compile_cached
+
         kernel = make_kernel(plan.options, mesh, impulses, ts, lanes)
-        _COMPILED[key] = kernel.lower(_to_global(m, mesh), _to_global(s, mesh)).compile()
+        disk_key = f"sweep kernel|{plan.options!r}|{impulses}|{ts.tobytes().hex()}|{ts.dtype.str}|{lanes}"
+        _COMPILED[key] = compile_cached(kernel, (_to_global(m, mesh), _to_global(s, mesh)), disk_key,
+                                        list(mesh.devices.flat))
     compiled = _COMPILED[key]
     per = None
     try:
@@ -686,7 +690,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         mem = f", {per_impact / 2**20:.1f} MiB per impact ({budget_src})" if per_impact else ""
         log(f"sweep: {n} impacts in {n_chunks} chunk(s) of {chunk} over {n_dev} device(s) x {chunk // n_dev // lanes} "
             f"group(s) of {lanes} lanes "
-            f"({jax.process_count()} process(es)), {np.dtype(dtype)}; compiled in {t_compile:.1f} s{mem}; "
+            f"({jax.process_count()} process(es)), {np.dtype(dtype)}; "
+            f"{'program loaded' if getattr(compiled, 'loaded', False) else 'compiled'} in {t_compile:.1f} s{mem}; "
             f"{int(done.sum())} chunk(s) already done")
     timing = []
     computed = 0

@@ -65,31 +65,25 @@ def test_impulse_table(one_subject):
 
 
 def test_eq10_moment_arms_agree_with_autodiff_along_the_run(one_subject):
-    """eq. 10 as the paper applies it, the ratio of sampled length and head-angle changes, against
-    -dl/dtheta from the autodiff lengthening speeds: ma = -(dl/dq . qdot) / (dtheta/dq . qdot)."""
+    """eq. 10 as the paper applies it, the ratio of sampled length and head-angle changes over an
+    interval, against the autodiff moment arm ma = -(dl/dq . qdot) / (dtheta/dq . qdot) averaged
+    over the same interval: dl / dtheta = int(-ma thetadot dt) / int(thetadot dt) exactly, so the
+    two differ only by the quadrature of the integrals (Simpson over the two 1 ms steps around
+    each sample), not by differentiating sampled data (which sharp events such as a muscle's
+    lengthening reversing within 3 ms limit to ~1e-2)."""
     coh, res = one_subject
     worst = 0.0
+    simpson = lambda f: f[:-2] + 4 * f[1:-1] + f[2:]  # noqa: E731  (the common factor h/3 cancels)
     for k, run in enumerate(res["runs"]):
         sk = {key: v[k] for key, v in res["samples"].items()}
         r = analyse_run(res["t"], sk, run, res["topology"], onset=float(run.load_t[0]), moment_arms="along-run")
-        L = sk["muscle_length"]
-        dth = _diff4(r["theta"])
-        ok = np.abs(r["theta_dot"]) > 0.3 * np.abs(r["theta_dot"]).max()
-        ok[:2] = ok[-2:] = False
-        fd = -(_diff4(L)[ok] / dth[ok, None])
-        ad = r["ma_muscle"][ok]
-        scale = np.abs(ad).max()
-        worst = max(worst, np.abs(fd - ad).max() / scale)
+        L, th, w = sk["muscle_length"], r["theta"], r["theta_dot"]
+        sampled = -(L[2:] - L[:-2]) / (th[2:] - th[:-2])[:, None]
+        ad = simpson(r["ma_muscle"] * w[:, None]) / simpson(w)[:, None]
+        ok = np.abs(w[1:-1]) > 0.3 * np.abs(w).max()
+        worst = max(worst, np.abs(sampled[ok] - ad[ok]).max() / np.abs(r["ma_muscle"]).max())
     print("worst eq.10 vs autodiff disagreement (relative to the largest moment arm):", worst)
-    assert worst < 1e-2  # fourth-order differences of 1 kHz samples limit it (measured 4.1e-3)
-
-
-def _diff4(x):
-    """Fourth-order central differences along the first axis, per sample (the two samples at each
-    end are left at 0; callers exclude them)."""
-    d = np.zeros_like(x)
-    d[2:-2] = (-x[4:] + 8 * x[3:-1] - 8 * x[1:-3] + x[:-4]) / 12
-    return d
+    assert worst < 3e-3  # Simpson's rule on 1 kHz samples (measured 1.0e-3)
 
 
 def test_rigid_moment_arms_are_autodiff_derivatives_of_length(one_subject):

@@ -1,0 +1,127 @@
+"""Compiled programs kept on disk, so that a repeated command skips tracing as well as compiling.
+
+JAX's persistent compilation cache (``neckjax.cli``) saves the XLA compilation of a repeated
+call, but the call is still traced and lowered first to find its cache entry: seconds for the
+sweep's kernel (``benchmarks/RESULTS.md``). :func:`compile_cached` stores the compiled
+executable itself (``jax.experimental.serialize_executable``) beside that cache, under a key made
+of everything that shapes the program — the caller's key (options, output times, lanes), the
+argument structure (the model's static topology included), shapes, dtypes and shardings, the
+devices, ``XLA_FLAGS`` and ``EQX_ON_ERROR``, the versions of jax, jaxlib, equinox and diffrax, and
+the source of every neckjax module — and loads it on the next call with the same key. Any other
+change (a new neckjax source, another topology) is a new key and compiles afresh. An entry that
+cannot be read is compiled again; nothing is stored when the compilation cache is off.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pickle
+from functools import lru_cache
+from pathlib import Path
+
+_PACKAGES = ("jax", "jaxlib", "equinox", "diffrax", "lineax", "optimistix")
+
+
+@lru_cache(maxsize=1)
+def source_fingerprint() -> str:
+    """SHA-256 of every neckjax source file and of the versions of the libraries it traces through."""
+    from importlib import metadata
+
+    h = hashlib.sha256()
+    root = Path(__file__).resolve().parent
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    for pkg in _PACKAGES:
+        try:
+            h.update(f"{pkg}={metadata.version(pkg)}".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{pkg}=none".encode())
+    return h.hexdigest()
+
+
+def executable_dir() -> Path | None:
+    """``<compilation cache>/executables``, or None when JAX's persistent cache is off."""
+    import jax
+
+    d = jax.config.jax_compilation_cache_dir
+    return Path(d) / "executables" if d else None
+
+
+def _leaf_signature(x) -> str:
+    sharding = getattr(x, "sharding", None)
+    spec = getattr(sharding, "spec", None)
+    return f"{getattr(x, 'shape', ())}/{getattr(x, 'dtype', type(x).__name__)}/{spec}"
+
+
+def program_key(key: str, args, devices) -> str:
+    """The on-disk name of the program ``key`` applied to ``args`` on ``devices``."""
+    import jax
+
+    leaves, treedef = jax.tree.flatten(args)
+    h = hashlib.sha256()
+    for part in (key, str(treedef), ";".join(_leaf_signature(x) for x in leaves),
+                 ",".join(f"{d.platform}:{d.id}" for d in devices), os.environ.get("XLA_FLAGS", ""),
+                 os.environ.get("EQX_ON_ERROR", ""), str(jax.config.jax_enable_x64), source_fingerprint()):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+class CachedProgram:
+    """A compiled program of pytree arguments; call it like the jitted function it came from."""
+
+    def __init__(self, compiled, treedef, loaded: bool):
+        self.compiled, self._treedef, self.loaded = compiled, treedef, loaded
+
+    def __call__(self, *args):
+        import jax
+
+        leaves, treedef = jax.tree.flatten(args)
+        if treedef != self._treedef:
+            raise ValueError("arguments of another structure than the program was compiled for")
+        return self.compiled(*leaves)
+
+    def memory_analysis(self):
+        return self.compiled.memory_analysis()
+
+
+def compile_cached(fn, args: tuple, key: str, devices, directory: Path | None = None) -> CachedProgram:
+    """Compile the jitted ``fn`` for ``args`` (a tuple of pytrees), or load it from disk.
+
+    ``key`` names everything the arguments do not show that shapes the program (static options,
+    closed-over constants). ``devices``: the devices the program runs on. ``directory``: where
+    programs are kept (default :func:`executable_dir`).
+    """
+    import jax
+
+    leaves, treedef = jax.tree.flatten(args)
+    flat = jax.jit(lambda *xs: fn(*jax.tree.unflatten(treedef, xs)))
+    d = (directory or executable_dir()) if jax.process_count() == 1 else None  # multi-process: not stored
+    path = d / f"{program_key(key, args, devices)}.bin" if d is not None else None
+    if path is not None and path.is_file():
+        try:
+            from jax.experimental.serialize_executable import deserialize_and_load
+
+            payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+            return CachedProgram(deserialize_and_load(payload, in_tree, out_tree, execution_devices=list(devices)),
+                                 treedef, loaded=True)
+        except Exception:  # noqa: BLE001  (unreadable or stale entry: compile again and replace it)
+            pass
+    compiled = flat.lower(*leaves).compile()
+    if path is not None:
+        try:
+            from jax.experimental.serialize_executable import serialize
+
+            payload, in_tree, out_tree = serialize(compiled)
+            if pickle.loads(pickle.dumps(out_tree)) != out_tree:  # e.g. equinox modules: return plain containers
+                raise ValueError("the program's output structure does not survive pickling")
+            blob = pickle.dumps((payload, in_tree, out_tree))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".tmp{os.getpid()}")
+            tmp.write_bytes(blob)
+            os.replace(tmp, path)
+        except Exception:  # noqa: BLE001  (not serializable here, or no room: the program still runs)
+            pass
+    return CachedProgram(compiled, treedef, loaded=False)
