@@ -4,16 +4,20 @@ import os
 import sys
 
 
-def sweep_host_devices(argv, environ, cores=None):
-    """XLA_FLAGS for ``sweep``: one host CPU device per core unless the user chose a count.
+SHARDED_COMMANDS = ("sweep", "study")  # they shard their runs over the local devices
 
-    ``sweep`` shards its chunks over ``jax.devices()``; on a CPU one device per core is about twice
-    one device whose threads share the cores (benchmarks/RESULTS.md). The flag must be set before
-    JAX starts, so it is set here, in a fresh process, and only for a single-process sweep.
+
+def sweep_host_devices(argv, environ, cores=None):
+    """XLA_FLAGS for ``sweep`` and ``study``: one host CPU device per core unless the user chose a count.
+
+    Both shard their runs over the local devices; on a CPU one device per core is about twice one
+    device whose threads share the cores (benchmarks/RESULTS.md). The flag must be set before JAX
+    starts, so it is set here, in a fresh process, and not for a multi-process sweep.
     Returns the new XLA_FLAGS, or None to leave the environment as it is.
     """
     flags = environ.get("XLA_FLAGS", "")
-    if not argv or argv[0] != "sweep" or "--coordinator" in argv or "xla_force_host_platform_device_count" in flags:
+    if (not argv or argv[0] not in SHARDED_COMMANDS or "--coordinator" in argv
+            or "xla_force_host_platform_device_count" in flags):
         return None
     if cores is None:
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

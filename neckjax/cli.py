@@ -257,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("study", help="the paper's study: 40 mild + 20 football impacts, impulses, figures",
                        description="Subject-specific models, activation estimation, the 40 mild impacts and "
-                                   "20 football impacts of a cohort as two vmapped batches, moment and angular-impulse "
+                                   "20 football impacts of a cohort in vmapped groups over the local devices, moment and angular-impulse "
                                    "analysis, tables and figures (README: 'The study').")
     s.add_argument("--cohort", type=Path, default=None, help="cohort directory (default: the embedded, synthetic one)")
     s.add_argument("--out", type=Path, required=True, help="output directory (replaced as a whole)")

@@ -4,7 +4,8 @@
 relaxed and cocontracted activation sets, the four mild impacts (sagittal extension and coronal
 lateral flexion x relaxed and cocontracted; 30 ms zero-force pre-load, then 300 ms) and the two
 football impacts (15 ms half-sine, 2000 N peak at the head mass centre, cocontracted), integrates
-the mild and the football impacts as two vmapped batches, and analyses every run (:mod:`neckjax.analysis`).
+every run in vmapped groups of similar cost over the local devices, and analyses every run
+(:mod:`neckjax.analysis`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from . import analysis as A
 from . import cohort as C
 from .cohort_io import Cohort
 from .model import Model, scale_model
-from .simulate import Options, Scenario, Trajectory, simulate_batch, stack
+from .simulate import Options, Scenario, Trajectory, stack
 
 PRELOAD_S = 0.03  # zero-force pre-load (s)
 DURATION_S = 0.30  # simulated after the pre-load (s)
@@ -140,35 +141,27 @@ def scenarios(base: Model, runs: list[Run]) -> Scenario:
     return stack(out)
 
 
-def _integrate_sets(models, scenarios, options, runs):
-    """The mild impacts as one vmapped batch and the football impacts as another (a batch steps
-    every run as often as its slowest one, and the football runs need several times the steps);
-    the trajectories come back in the order of ``runs``."""
-    sets = [[k for k, r in enumerate(runs) if r.condition not in FOOTBALL_CONDITIONS],
-            [k for k, r in enumerate(runs) if r.condition in FOOTBALL_CONDITIONS]]
-    sets = [np.asarray(ix) for ix in sets if ix]
-    from .executables import compile_cached
-
-    def batch(m, s):  # plain containers out: the program is kept on disk (neckjax.executables)
-        tr = simulate_batch(m, s, options, model_batched=True)
-        return {f: getattr(tr, f) for f in _TRAJECTORY_FIELDS}
-
-    parts = []
-    for ix in sets:
-        take = lambda x, ix=ix: x[ix]  # noqa: E731
-        args = (jax.tree.map(take, models), jax.tree.map(take, scenarios))
-        program = compile_cached(batch, args, f"study batch|{options!r}", jax.devices()[:1])
-        parts.append(Trajectory(**jax.device_get(program(*args))))
-    order = np.argsort(np.concatenate(sets))
-    return jax.tree.map(lambda *x: np.concatenate(x)[order], *parts)
+# Typical solver steps per condition (embedded cohort, rigid tendons, 2026-12-14): they only decide
+# which runs share a vmapped group of lanes (neckjax.sweep.lane_order), never a result.
+TYPICAL_STEPS = {"extension_relaxed": 2600, "extension_cocontracted": 4500, "lateral_relaxed": 1000,
+                 "lateral_cocontracted": 1300, "football_extension": 12000, "football_lateral": 12000}
 
 
-_TRAJECTORY_FIELDS = ("ts", "q", "u", "fiber", "result", "num_steps")
+def _integrate(models, scenarios, options, runs, devices=None):
+    """Every run in groups of 8 lanes (CPU) sharded over the local devices, runs of similar cost
+    together (a vmapped group steps all its runs as often as its slowest needs; the football
+    impacts need several times the steps of the mild ones); a run's result depends on the lane
+    width only (:func:`neckjax.sweep.integrate_lanes`). Trajectories in the order of ``runs``."""
+    from .sweep import integrate_lanes
+
+    out = integrate_lanes(models, scenarios, options, keys=[r.condition for r in runs],
+                          costs=[TYPICAL_STEPS.get(r.condition) for r in runs], devices=devices)
+    return Trajectory(**out)
 
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
               log=print, moment_arms: str = "rigid"):
-    """Build, integrate (two vmapped batches: mild, football) and analyse the whole study. Returns a dict of results.
+    """Build, integrate (groups of lanes over the local devices) and analyse the whole study. Returns a dict of results.
     ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.analyse_run`)."""
     if moment_arms not in A.MOMENT_ARMS:
         raise ValueError(f"moment_arms must be one of {A.MOMENT_ARMS}, got {moment_arms!r}")
@@ -177,11 +170,12 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     log(f"building {len(cohort.subjects)} subject models and activation sets...")
     runs, models, activations = build_runs(base, cohort, strength_reference, log=log)
     t_build = time.perf_counter() - t0
-    log(f"integrating {len(runs)} runs as two batches, mild and football ({options.muscles} muscles, 80 ligaments)...")
+    log(f"integrating {len(runs)} runs on {len(jax.local_devices())} device(s) in groups of similar cost "
+        f"({options.muscles} muscles, 80 ligaments)...")
     sc = scenarios(base, runs)
     mstack = stack([scale_model(m, {}) for m in models])
     t1 = time.perf_counter()
-    traj = _integrate_sets(mstack, sc, options, runs)
+    traj = _integrate(mstack, sc, options, runs)
     t_sim = time.perf_counter() - t1
     failed = [f"{r.subject}/{r.condition}" for r, code in zip(runs, traj.result) if code != 0]
     if failed:

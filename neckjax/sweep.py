@@ -362,8 +362,12 @@ def summarise(model, scenario, traj, options, impulses: bool):
     return jax.vmap(lambda m, s, t: summarise_one(m, s, t, options, impulses))(model, scenario, traj)
 
 
-def make_kernel(options, mesh, impulses: bool, ts, lanes: int):
-    """jit(shard_map(simulate + summarise)) over the mesh's ``batch`` axis.
+TRAJECTORY_FIELDS = ("ts", "q", "u", "fiber", "result", "num_steps")
+
+
+def make_kernel(options, mesh, impulses: bool, ts, lanes: int, trajectories: bool = False):
+    """jit(shard_map(simulate + summarise)) over the mesh's ``batch`` axis (``trajectories``: the
+    solutions themselves, as a dict of :data:`TRAJECTORY_FIELDS`, instead of the summaries).
 
     Each device integrates its shard as a loop over groups of ``lanes`` impacts, each group one
     vmapped solve. The vectorised code of a group depends on its width (XLA reduces in a
@@ -384,7 +388,10 @@ def make_kernel(options, mesh, impulses: bool, ts, lanes: int):
     def one(ms):
         m, s = ms
         s = eqx.tree_at(lambda x: x.ts, s, jnp.asarray(ts, s.ts.dtype))
-        return summarise_one(m, s, _solve(m, s, options), options, impulses)  # _solve: simulate_batch's kernel
+        traj = _solve(m, s, options)  # simulate_batch's kernel
+        if trajectories:  # (empty fields, e.g. rigid tendons' fiber states, do not pass lax.map's batching)
+            return {f: getattr(traj, f) for f in TRAJECTORY_FIELDS if getattr(traj, f).size}
+        return summarise_one(m, s, traj, options, impulses)
 
     def local(models, scenarios):
         return jax.lax.map(one, (models, scenarios), batch_size=lanes)
@@ -478,9 +485,9 @@ def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: in
 
 # --- which impact runs in which lane ---------------------------------------------------------------
 
-def predicted_steps(plan: Plan, indices, seen: dict) -> list:
+def predicted_steps(plan: Plan, indices, seen: dict, prior: dict | None = None) -> list:
     """Solver steps expected of each impact: those of its base run at the nearest scale point
-    already computed (``seen``: (point, run) -> steps), else None."""
+    already computed (``seen``: (point, run) -> steps), else ``prior[condition]``, else None."""
     by_run: dict = {}
     for (p, r), steps in seen.items():
         by_run.setdefault(r, []).append((p, steps))
@@ -488,7 +495,8 @@ def predicted_steps(plan: Plan, indices, seen: dict) -> list:
     for i in indices:
         p, r = plan.impact(int(i))
         near = min(by_run.get(r, []), key=lambda ps: (abs(ps[0] - p), ps[0]), default=None)
-        out.append(None if near is None else float(near[1]))
+        guess = (prior or {}).get(plan.runs[r].condition) if near is None else near[1]
+        out.append(None if guess is None else float(guess))
     return out
 
 
@@ -522,6 +530,40 @@ def lane_order(costs, keys, n_dev: int, lanes: int) -> np.ndarray:
         slots[d].append(g)
         load[d] += cost[g]
     return np.array([j for d in range(n_dev) for g in slots[d] for j in groups[g]], dtype=np.int64)
+
+
+def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | None = None, devices=None):
+    """Integrate stacked runs (models and scenarios along a leading axis, one output grid) in
+    groups of ``lanes`` packed by ``costs`` / ``keys`` (:func:`lane_order`) and sharded over
+    ``devices`` (default: the local devices); the trajectories (numpy, a dict of
+    :data:`TRAJECTORY_FIELDS`) come back in the input order. As in a sweep, a run's result depends
+    on the lane width only, not on the other runs, their order or the number of devices."""
+    import jax
+
+    from .executables import compile_cached
+
+    devices = list(devices or jax.local_devices())
+    mesh = device_mesh(devices)
+    n = len(keys)
+    lanes = lanes or AUTO_LANES.get(devices[0].platform, AUTO_LANES["cpu"])
+    width = len(devices) * lanes
+    chunk = -(-n // width) * width
+    costs = list(costs) if costs is not None else [None] * n
+    cheapest = min(range(n), key=lambda j: (costs[j] is None, costs[j] or 0.0, -j))
+    padded = list(range(n)) + [cheapest] * (chunk - n)
+    order = lane_order([costs[j] for j in padded], [keys[j] for j in padded], len(devices), lanes)
+    rows = np.asarray([padded[j] for j in order])
+    take = lambda x: np.asarray(x)[rows]  # noqa: E731
+    args = (_to_global(jax.tree.map(take, models), mesh), _to_global(jax.tree.map(take, scenarios), mesh))
+    ts = np.asarray(scenarios.ts[0])
+    kernel = make_kernel(options, mesh, False, ts, lanes, trajectories=True)
+    program = compile_cached(kernel, args, f"trajectory kernel|{options!r}|{ts.tobytes().hex()}|{lanes}", devices)
+    out = jax.device_get(program(*args))
+    back = np.argsort(order)
+    out = {k: np.asarray(v)[back][:n] for k, v in out.items()}
+    if "fiber" not in out:
+        out["fiber"] = np.zeros(out["q"].shape[:2] + (0,), dtype=out["q"].dtype)
+    return out
 
 
 # --- host-side rows -----------------------------------------------------------------------------
@@ -696,6 +738,10 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
     timing = []
     computed = 0
     seen = _steps_on_disk(plan, out, n_chunks, done) if writer else {}  # (point, run) -> solver steps
+    if plan.meta.get("source") == "cohort":  # before any is computed: the study's typical steps per condition
+        from .study import TYPICAL_STEPS as prior
+    else:
+        prior = None
     t_loop = time.perf_counter()
     done_impacts = sum(min((k + 1) * chunk, n) - k * chunk for k in range(n_chunks) if done[k])
     for k in todo:
@@ -704,10 +750,10 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         tc = time.perf_counter()
         indices = [k * chunk + j for j in range(chunk)]
         real = [i for i in indices if i < n]
-        costs = predicted_steps(plan, real, seen)
+        costs = predicted_steps(plan, real, seen, prior)
         cheapest = real[min(range(len(real)), key=lambda j: (costs[j] is None, costs[j] or 0.0, -j))]
         padded = real + [cheapest] * (chunk - len(real))  # the last chunk fills up with its cheapest impact
-        pc = predicted_steps(plan, padded, seen)
+        pc = predicted_steps(plan, padded, seen, prior)
         order = lane_order(pc, [plan.runs[plan.impact(i)[1]].condition for i in padded], n_dev, lanes)
         if jax.process_count() > 1:  # process 0's order (it alone read the finished chunks' steps)
             from jax.experimental import multihost_utils

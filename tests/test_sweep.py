@@ -116,9 +116,9 @@ def test_cli_spec_errors(tmp_path, capsys):
     assert not (tmp_path / "o" / "results.csv").exists()
 
 
-def test_sweep_command_makes_one_host_device_per_core():
-    """`python -m neckjax sweep` sets one host device per core unless XLA_FLAGS has a count, or the
-    sweep is multi-process, or another command runs."""
+def test_sweep_and_study_commands_make_one_host_device_per_core():
+    """`python -m neckjax sweep` and `study` set one host device per core unless XLA_FLAGS has a
+    count, or the sweep is multi-process; other commands leave it."""
     from neckjax.__main__ import sweep_host_devices
 
     flag = "--xla_force_host_platform_device_count"
@@ -127,7 +127,8 @@ def test_sweep_command_makes_one_host_device_per_core():
         f"--xla_dump_to=x {flag}=2"
     assert sweep_host_devices(["sweep", "s.json"], {"XLA_FLAGS": f"{flag}=1"}, cores=4) is None
     assert sweep_host_devices(["sweep", "s.json", "--coordinator", "h:1"], {}, cores=4) is None
-    assert sweep_host_devices(["study", "--out", "d"], {}, cores=4) is None
+    assert sweep_host_devices(["study", "--out", "d"], {}, cores=4) == f"{flag}=4"
+    assert sweep_host_devices(["fit", "spec.json"], {}, cores=4) is None
     assert sweep_host_devices(["sweep", "s.json"], {}, cores=1) is None
 
 
@@ -145,8 +146,11 @@ def test_lane_order_packs_like_impacts_and_balances_devices():
     order = W.lane_order([None] * 8, list("abababab"), n_dev=2, lanes=2)
     assert all(len({"abababab"[j] for j in order[g * 2:(g + 1) * 2]}) == 1 for g in range(4))
     # history: the same base run at the nearest computed scale point
-    plan = W.Plan(base_model=None, options=None, runs=[None, None], points=[{}, {}, {}], scale_keys=())
-    assert W.predicted_steps(plan, [0, 1, 4, 5], {(0, 0): 10, (2, 0): 30, (0, 1): 7}) == [10.0, 7.0, 30.0, 7.0]
+    plan = W.Plan(base_model=None, options=None, runs=[W.BaseRun("", c, None, None) for c in "ab"],
+                  points=[{}, {}, {}], scale_keys=())
+    seen = {(0, 0): 10, (2, 0): 30, (0, 1): 7}
+    assert W.predicted_steps(plan, [0, 1, 4, 5], seen) == [10.0, 7.0, 30.0, 7.0]
+    assert W.predicted_steps(plan, [0, 1], {}, prior={"a": 5}) == [5.0, None]
 
 
 def test_lane_order_does_not_change_results(model):
