@@ -532,6 +532,16 @@ def lane_order(costs, keys, n_dev: int, lanes: int) -> np.ndarray:
     return np.array([j for d in range(n_dev) for g in slots[d] for j in groups[g]], dtype=np.int64)
 
 
+def pack_lanes(items: list, costs: list, keys: list, chunk: int, n_dev: int, lanes: int):
+    """``(padded, order)``: ``items`` filled up to ``chunk`` with copies of the cheapest one (by
+    ``costs``; the last one when none is known) and the lane order of :func:`lane_order`, so that
+    lane ``pos`` runs ``padded[order[pos]]``."""
+    cheap = min(range(len(items)), key=lambda j: (costs[j] is None, costs[j] or 0.0, -j))
+    k = chunk - len(items)
+    order = lane_order(list(costs) + [costs[cheap]] * k, list(keys) + [keys[cheap]] * k, n_dev, lanes)
+    return list(items) + [items[cheap]] * k, order
+
+
 def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | None = None, devices=None):
     """Integrate stacked runs (models and scenarios along a leading axis, one output grid) in
     groups of ``lanes`` packed by ``costs`` / ``keys`` (:func:`lane_order`) and sharded over
@@ -548,10 +558,8 @@ def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | N
     lanes = lanes or AUTO_LANES.get(devices[0].platform, AUTO_LANES["cpu"])
     width = len(devices) * lanes
     chunk = -(-n // width) * width
-    costs = list(costs) if costs is not None else [None] * n
-    cheapest = min(range(n), key=lambda j: (costs[j] is None, costs[j] or 0.0, -j))
-    padded = list(range(n)) + [cheapest] * (chunk - n)
-    order = lane_order([costs[j] for j in padded], [keys[j] for j in padded], len(devices), lanes)
+    padded, order = pack_lanes(list(range(n)), list(costs) if costs is not None else [None] * n, list(keys), chunk,
+                               len(devices), lanes)
     rows = np.asarray([padded[j] for j in order])
     take = lambda x: np.asarray(x)[rows]  # noqa: E731
     args = (_to_global(jax.tree.map(take, models), mesh), _to_global(jax.tree.map(take, scenarios), mesh))
@@ -750,11 +758,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         tc = time.perf_counter()
         indices = [k * chunk + j for j in range(chunk)]
         real = [i for i in indices if i < n]
-        costs = predicted_steps(plan, real, seen, prior)
-        cheapest = real[min(range(len(real)), key=lambda j: (costs[j] is None, costs[j] or 0.0, -j))]
-        padded = real + [cheapest] * (chunk - len(real))  # the last chunk fills up with its cheapest impact
-        pc = predicted_steps(plan, padded, seen, prior)
-        order = lane_order(pc, [plan.runs[plan.impact(i)[1]].condition for i in padded], n_dev, lanes)
+        padded, order = pack_lanes(real, predicted_steps(plan, real, seen, prior),
+                                   [plan.runs[plan.impact(i)[1]].condition for i in real], chunk, n_dev, lanes)
         if jax.process_count() > 1:  # process 0's order (it alone read the finished chunks' steps)
             from jax.experimental import multihost_utils
 
