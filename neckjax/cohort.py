@@ -147,25 +147,6 @@ def _balance_terms(model: Model, ligaments: bool, log_base: float):
     return act.T, b
 
 
-_BALANCE_PROGRAMS: dict = {}
-
-
-def _balance_program(model: Model, ligaments: bool, log_base: float):
-    """:func:`_balance_terms` compiled once per process and topology, kept on disk by the commands
-    (:mod:`neckjax.executables`), so a repeated command neither traces nor compiles it."""
-    import jax
-
-    from .executables import compile_cached
-
-    leaves = jax.tree.leaves(model)
-    key = (jax.tree.structure(model), ligaments, log_base, tuple((x.shape, x.dtype.str) for x in leaves))
-    if key not in _BALANCE_PROGRAMS:
-        fn = jax.jit(lambda m: _balance_terms(m, ligaments, log_base))
-        _BALANCE_PROGRAMS[key] = compile_cached(fn, (model,), f"balance terms|{ligaments}|{log_base!r}",
-                                                jax.devices()[:1])
-    return _BALANCE_PROGRAMS[key]
-
-
 def estimate_activations(model: Model, state: str, ligaments: bool = True, log_base: float = np.e) -> ActivationSolution:
     """Static-balance activations at the neutral posture (linear program, scipy HiGHS).
 
@@ -179,7 +160,7 @@ def estimate_activations(model: Model, state: str, ligaments: bool = True, log_b
         raise ValueError(f"muscle state must be 'relaxed' or 'cocontracted', got {state!r}")
     t = model.topology
     n = len(t.muscle_names)
-    A, b = (np.asarray(x) for x in _balance_program(model, bool(ligaments), float(log_base))(model))
+    A, b = (np.asarray(x) for x in _balance_terms(model, bool(ligaments), float(log_base)))
     scm = np.array([g == "SCM" for g in t.muscle_groups])
     lo = np.where(scm, SCM_ACTIVATION[state], MIN_ACTIVATION)
     hi = np.where(scm, SCM_ACTIVATION[state], 1.0)
