@@ -1,4 +1,5 @@
-"""Rigid-body dynamics of the head-neck tree: ABA, RNEA and the mass matrix (Featherstone 2008).
+"""Rigid-body dynamics of the head-neck tree: ABA, RNEA and the mass matrix (Featherstone 2008),
+and the same forward dynamics from the ground-frame body Jacobians (the simulator's fixed-torso path).
 
 Each joint's free rotation axes become a chain of revolute "links": the link of an axis is the
 frame after its rotation, massless except the joint's last free axis, which carries the child
@@ -23,6 +24,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from . import kinematics as K
 from .model import Model
 from .spatial import axis_angle, crf, crm, mcI, xform
 
@@ -190,3 +192,75 @@ def bias_forces(model: Model, q, qd, gravity: bool = True):
 def kinetic_energy(model: Model, q, qd):
     """1/2 qd^T M(q) qd (J)."""
     return 0.5 * qd @ (mass_matrix(model, q) @ qd)
+
+
+def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None):
+    """Forward dynamics qdd = M^-1 (tau - C) of the fixed-root tree from its ground-frame kinematics.
+
+    The same equations as :func:`aba`, assembled from the body Jacobians instead of a recursion
+    (every step is one batched operation over bodies or dofs, which is what makes it cheap under
+    XLA for this 20-dof chain):
+
+        M = sum_b J_b^T Lambda_b J_b,   C = sum_b J_b^T w_b,
+
+    with ``Lambda_b`` the spatial inertia of body b about its origin and ``w_b`` its Newton-Euler
+    wrench (about the origin) at the velocity-product accelerations ``Jdot_b u``. These follow from
+    the axes: axis k turns with the frame it is fixed in, ``Wdot_k = Omega_k x W_k``, and its centre
+    moves with the joint's parent body. ``M`` is solved by :func:`solve_spd`.
+
+    Args:
+        R, o, W, C: body frames, dof axes and centres (:func:`neckjax.kinematics.frames_and_axes`).
+        J: body Jacobians (:func:`neckjax.kinematics.body_jacobians`).
+        u, tau: coordinate rates and applied generalized forces (gravity included), (n_dof,).
+        free: optional (n_dof,) 0/1 mask; dofs with 0 are locked (qdd = 0; they must have u = 0).
+    """
+    B = model.bodies
+    path, joint_parent, before = K.tree_paths(model.topology)
+    dt = J.dtype
+    path, before = jnp.asarray(path, dt), jnp.asarray(before, dt)
+    twist = jnp.einsum("bsk,k->bs", J, u)
+    w, v = twist[:, :3], twist[:, 3:]
+    r = jnp.einsum("bij,bj->bi", R, B.com)  # origin -> mass centre, ground
+    Ic = jnp.einsum("bij,bjk,blk->bil", R, B.inertia, R)  # about the mass centre, ground
+    Jw, Jv = J[:, :3], J[:, 3:]
+    Jc = Jv + jnp.cross(jnp.swapaxes(Jw, 1, 2), r[:, None, :]).swapaxes(1, 2)  # mass-centre velocity
+    M = jnp.einsum("bik,bij,bjl->kl", Jw, Ic, Jw) + jnp.einsum("b,bik,bil->kl", B.mass, Jc, Jc)
+    # velocity-product accelerations Jdot u: angular (alpha0) and of each origin (a0)
+    wp, vp, op = w[joint_parent], v[joint_parent], o[joint_parent]
+    Om = wp + before @ (W * u[:, None])  # angular velocity of the frame each axis is fixed in
+    dW = jnp.cross(Om, W)
+    dC = vp + jnp.cross(wp, C - op)  # velocity of each axis centre
+    pu = path * u[None, :]
+    alpha0 = pu @ dW
+    a0 = jnp.einsum("bk,bki->bi", pu, jnp.cross(dW[None], o[:, None] - C[None])
+                    + jnp.cross(W[None], v[:, None] - dC[None]))
+    ac0 = a0 + jnp.cross(alpha0, r) + jnp.cross(w, jnp.cross(w, r))
+    Nc = jnp.einsum("bij,bj->bi", Ic, alpha0) + jnp.cross(w, jnp.einsum("bij,bj->bi", Ic, w))
+    bias = jnp.einsum("bik,bi->k", Jw, Nc) + jnp.einsum("bik,bi->k", Jc, B.mass[:, None] * ac0)
+    rhs = tau - bias
+    if free is not None:
+        f = jnp.asarray(free, dt)
+        M = M * f[:, None] * f[None, :] + jnp.diag(1.0 - f)
+        rhs = rhs * f
+    return solve_spd(M, rhs)
+
+
+def solve_spd(M, b):
+    """x = M^-1 b for a symmetric positive definite M: Gaussian elimination without pivoting
+    (none is needed for SPD matrices), unrolled over the static size, then back substitution.
+
+    Not LAPACK: jaxlib's CPU LAPACK kernels spread a vmapped batch over the host's thread pool and
+    wait for it, which deadlocks when every pool thread is running a device's program (one host
+    device per core, as ``neckjax.sweep`` uses).
+    """
+    n = M.shape[-1]
+    A = jnp.concatenate([M, b[:, None]], axis=1)
+    rows = []
+    for _ in range(n):
+        r = A[0] / A[0, 0]  # pivot row of the trailing system, normalised
+        rows.append(r)
+        A = A[1:, 1:] - jnp.outer(A[1:, 0], r[1:])
+    x = [rows[-1][-1]]
+    for r in reversed(rows[:-1]):  # x_j = r_j[-1] - sum_k r_j[k] x_k
+        x.insert(0, r[-1] - r[1:-1] @ jnp.stack(x))
+    return jnp.stack(x)

@@ -133,46 +133,72 @@ def ligament_moment_arms(model: Model, q: Q) -> Float[Array, "n_ligaments n_dof"
 
 # --- explicit Jacobians (the simulator's fast path) -------------------------------------------
 
-def frames_and_jacobians(model: Model, q: Q):
-    """Body frames and their geometric Jacobians, in one pass over the tree.
+def tree_paths(topology):
+    """Static structure of the revolute chain (numpy).
+
+    Returns:
+        path (n_bodies, n_dof): 1 where dof k lies between the root and body b.
+        joint_parent (n_dof,): the parent body of the joint each dof belongs to.
+        before (n_dof, n_dof): 1 where dof j precedes dof k in the same joint (its rotation comes first).
+    """
+    t = topology
+    nb, n = len(t.body_names), t.n_dof
+    path, before = np.zeros((nb, n)), np.zeros((n, n))
+    joint_parent = np.zeros(n, dtype=np.int32)
+    for i in range(1, nb):
+        j, par = i - 1, t.parent[i]
+        mine = [d for d in t.axis_dof[j] if d >= 0]
+        path[i] = path[par]
+        path[i, mine] = 1.0
+        for a, d in enumerate(mine):
+            joint_parent[d] = par
+            before[d, mine[:a]] = 1.0
+    return path, joint_parent, before
+
+
+def frames_and_axes(model: Model, q: Q):
+    """Body frames, and the ground-frame axis and centre of every dof, in one pass over the tree.
 
     Returns:
         R (n_bodies, 3, 3), o (n_bodies, 3): as :func:`forward_kinematics`.
-        J (n_bodies, 6, n_dof): twist of each body (angular velocity; velocity of its origin),
-        ground frame, per unit coordinate rate: J[b, :, k] = (w_k; w_k x (o_b - c_k)) for the dofs
-        k between the root and b, with w_k the world axis of dof k times its slope and c_k the
-        origin of its joint frame.
+        W (n_dof, 3): world axis of each dof times its slope (angular velocity per unit rate).
+        C (n_dof, 3): origin of each dof's joint frame (a point on its axis, fixed in the parent body).
     """
     t, J = model.topology, model.joints
     dt = J.axis.dtype
-    nb, n = len(t.body_names), t.n_dof
+    n = t.n_dof
     Rs, ps = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dtype=dt)]
     axes, centers = [None] * n, [None] * n
-    dofs_of = [()]  # dofs on the path from the root to each body
-    for i in range(1, nb):
+    for i in range(1, len(t.body_names)):
         j, par = i - 1, t.parent[i]
         R = Rs[par] @ J.parent_R[j]
         c = Rs[par] @ J.parent_p[j] + ps[par]
-        mine = []
         for k, dof in enumerate(t.axis_dof[j]):
             if dof >= 0:
                 axes[dof] = (R @ J.axis[j, k]) * J.slope[j, k]
                 centers[dof] = c
                 R = R @ axis_angle(J.axis[j, k], J.slope[j, k] * q[dof])
-                mine.append(dof)
         R_B = R @ J.child_R[j].T
         Rs.append(R_B)
         ps.append(c - R_B @ J.child_p[j])
-        dofs_of.append(dofs_of[par] + tuple(mine))
-    R, o = jnp.stack(Rs), jnp.stack(ps)
-    W, C = jnp.stack(axes), jnp.stack(centers)  # (n, 3)
-    mask = np.zeros((nb, n))
-    for b, ds in enumerate(dofs_of):
-        mask[b, list(ds)] = 1.0
-    mask = jnp.asarray(mask, dtype=dt)
+    return jnp.stack(Rs), jnp.stack(ps), jnp.stack(axes), jnp.stack(centers)
+
+
+def body_jacobians(topology, o, W, C):
+    """Geometric Jacobians (n_bodies, 6, n_dof) from :func:`frames_and_axes`: the twist of each body
+    (angular velocity; velocity of its origin), ground frame, per unit coordinate rate:
+    J[b, :, k] = (w_k; w_k x (o_b - c_k)) for the dofs k between the root and b."""
+    path = jnp.asarray(tree_paths(topology)[0], dtype=o.dtype)
+    nb, n = path.shape
     lin = jnp.cross(W[None, :, :], o[:, None, :] - C[None, :, :])  # (nb, n, 3)
-    Jac = jnp.concatenate([jnp.broadcast_to(W[None], (nb, n, 3)), lin], axis=-1) * mask[:, :, None]
-    return R, o, jnp.swapaxes(Jac, 1, 2)
+    Jac = jnp.concatenate([jnp.broadcast_to(W[None], (nb, n, 3)), lin], axis=-1) * path[:, :, None]
+    return jnp.swapaxes(Jac, 1, 2)
+
+
+def frames_and_jacobians(model: Model, q: Q):
+    """Body frames ``R``, ``o`` and their geometric Jacobians ``J`` (:func:`body_jacobians`)."""
+    R, o, W, C = frames_and_axes(model, q)
+    return R, o, body_jacobians(model.topology, o, W, C)
 
 
 def gather(idx: tuple[int, ...], x):

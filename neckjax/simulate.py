@@ -145,6 +145,8 @@ class ElementKinematics(eqx.Module):
     o: Array  # (n_bodies, 3) body origins, m
     J: Array  # (n_bodies, 6, n_dof) body Jacobians (angular; origin velocity)
     twist: Array  # (n_bodies, 6) = J u
+    axis: Array  # (n_dof, 3) world axis of each dof times its slope
+    center: Array  # (n_dof, 3) origin of each dof's joint frame, m
     muscle_length: Array  # (n_muscles,) m
     muscle_speed: Array  # (n_muscles,) m/s, lengthening positive
     seg_point_a: Array  # (n_segments, 3) m, first point of each path segment
@@ -181,7 +183,8 @@ def _bushing_N(theta):
 def element_kinematics(model: Model, scenario: Scenario, options: Options, q, u) -> ElementKinematics:
     """Kinematics stage: frames, Jacobians, path lengths and lengthening speeds (one tree pass)."""
     t = model.topology
-    R, o, J = K.frames_and_jacobians(model, q)
+    R, o, W, C = K.frames_and_axes(model, q)
+    J = K.body_jacobians(t, o, W, C)
     twist = jnp.einsum("bsk,k->bs", J, u)
     # muscles: straight segments between path points
     x, v = K.points_and_velocities(R, o, twist, t.point_body, model.muscles.points)
@@ -218,7 +221,7 @@ def element_kinematics(model: Model, scenario: Scenario, options: Options, q, u)
         theta = theta_dot = jnp.zeros((0, 3), dtype=q.dtype)
         N = jnp.zeros((0, 3, 3), dtype=q.dtype)
     return ElementKinematics(
-        R=R, o=o, J=J, twist=twist,
+        R=R, o=o, J=J, twist=twist, axis=W, center=C,
         muscle_length=K.scatter_sum(owner, seg_len, nm),
         muscle_speed=K.scatter_sum(owner, seg_speed, nm),
         seg_point_a=xa, seg_point_b=xb, seg_dir=seg_dir,
@@ -321,7 +324,7 @@ def vector_field(t, y: State, args):
     forces = element_forces(model, options, scenario, t, kin, y.fiber)
     tau = jnp.einsum("bsk,bs->k", kin.J, body_wrenches(model, options, kin, forces))
     if scenario.torso is None:
-        qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free)
+        qdd = dynamics.jacobian_dynamics(model, kin.R, kin.o, kin.J, kin.axis, kin.center, y.u, tau, free=scenario.free)
     else:
         _, base_v, base_a = base_motion(scenario.torso, t)
         qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=base_v, base_a=base_a)

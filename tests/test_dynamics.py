@@ -85,3 +85,45 @@ def test_kinetic_energy_from_mass_matrix(model, ref):
     # power balance: d/dt KE = u . (tau - C) - ... check u^T M u via RNEA at qdd = u (linear in qdd)
     M = D.mass_matrix(model, q)
     assert abs(D.kinetic_energy(model, q, u) - 0.5 * u @ M @ u) < 1e-14
+
+
+def _jacobian_qdd(model, q, u, tau, free=None):
+    from neckjax import kinematics as K
+
+    R, o, W, C = K.frames_and_axes(model, q)
+    return D.jacobian_dynamics(model, R, o, K.body_jacobians(model.topology, o, W, C), W, C, u, tau, free=free)
+
+
+def test_jacobian_dynamics_satisfies_opensim_equations_and_equals_aba(model, ref):
+    """The simulator's fixed-torso dynamics: M qdd + C = tau with OpenSim's M and C at all 48
+    reference states, and the same qdd as the ABA (random forces, all dofs free)."""
+    rng = np.random.default_rng(5)
+    f = jax.jit(jax.vmap(lambda q, u, t: _jacobian_qdd(model, q, u, t)))
+    tau = rng.normal(0, 2, ref["q"].shape)
+    qdd = np.asarray(f(ref["q"], ref["u"], tau))
+    aba = np.asarray(jax.jit(jax.vmap(lambda q, u, t: D.aba(model, q, u, t)))(ref["q"], ref["u"], tau))
+    for k in range(len(qdd)):
+        residual = ref["M"][k] @ qdd[k] + ref["C"][k] - tau[k]
+        assert np.abs(residual).max() / np.abs(tau[k]).max() < REL
+        assert rel_err(qdd[k], aba[k]) < REL
+
+
+def test_locked_jacobian_dynamics_equals_locked_aba(model, ref):
+    rng = np.random.default_rng(6)
+    for k in range(4):
+        free = (rng.random(20) > 0.4).astype(float)
+        q, u = jnp.asarray(ref["q"][k]), jnp.asarray(ref["u"][k] * free)
+        tau = jnp.asarray(rng.normal(0, 2, 20))
+        qdd = _jacobian_qdd(model, q, u, tau, free=free)
+        assert np.all(np.asarray(qdd)[free == 0] == 0)
+        assert rel_err(qdd, D.aba(model, q, u, tau, free=free)) < REL
+
+
+def test_solve_spd_equals_lapack():
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(20, 20))
+    M = A @ A.T + 0.1 * np.eye(20)  # condition number ~1e4
+    b = rng.normal(size=20)
+    x = np.asarray(D.solve_spd(jnp.asarray(M), jnp.asarray(b)))
+    expected = np.linalg.solve(M, b)
+    assert np.abs(x - expected).max() / np.abs(expected).max() < 1e-10
