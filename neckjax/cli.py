@@ -44,7 +44,9 @@ def _enable_compilation_cache():
     if not d:
         d = str(Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "neckjax" / "xla")
     jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # every program, the small ones of eager operations too (building a cohort's subjects runs ~90
+    # of them at ~20 ms of compilation each; a cached command reads them back instead)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     # JAX does not store executables with host callbacks, and equinox's default runtime checks
     # (diffrax's checks of ts and dt0) are host callbacks. With EQX_ON_ERROR=nan they become NaNs,
     # which the commands report as failed runs; the inputs they check are validated before that.

@@ -147,20 +147,28 @@ def _balance_terms(model: Model, ligaments: bool, log_base: float):
     return act.T, b
 
 
-def estimate_activations(model: Model, state: str, ligaments: bool = True, log_base: float = np.e) -> ActivationSolution:
+def balance_terms(model: Model, ligaments: bool = True, log_base: float = np.e):
+    """(A, b) of the static balance A a + b = 0 at the neutral posture (numpy): the generalized
+    forces of each muscle's full activation, and those of passive muscle, ligaments and gravity."""
+    return tuple(np.asarray(x) for x in _balance_terms(model, bool(ligaments), float(log_base)))
+
+
+def estimate_activations(model: Model, state: str, ligaments: bool = True, log_base: float = np.e,
+                         terms=None) -> ActivationSolution:
     """Static-balance activations at the neutral posture (linear program, scipy HiGHS).
 
     Balance: sum_i a_i tau_i(active) + tau(passive muscle) + tau(ligaments) + tau(gravity) = 0 on
     every free coordinate, a_i in [0.01, 1], SCM (stern_mast, cleid_mast, cleid_occ, both sides)
     fixed at 20 % (``"relaxed"``: minimise sum a) or 80 % (``"cocontracted"``: maximise sum a).
     Equality is relaxed by non-negative slacks with a large cost, so the program is always
-    feasible; the residual of every solution is returned.
+    feasible; the residual of every solution is returned. ``terms``: :func:`balance_terms` of
+    this model with these ``ligaments`` and ``log_base``, when they are already at hand.
     """
     if state not in SCM_ACTIVATION:
         raise ValueError(f"muscle state must be 'relaxed' or 'cocontracted', got {state!r}")
     t = model.topology
     n = len(t.muscle_names)
-    A, b = (np.asarray(x) for x in _balance_terms(model, bool(ligaments), float(log_base)))
+    A, b = terms if terms is not None else balance_terms(model, ligaments, log_base)
     scm = np.array([g == "SCM" for g in t.muscle_groups])
     lo = np.where(scm, SCM_ACTIVATION[state], MIN_ACTIVATION)
     hi = np.where(scm, SCM_ACTIVATION[state], 1.0)

@@ -105,7 +105,8 @@ def build_runs(base: Model, cohort: Cohort, strength_reference: str = "paper", l
             s_F = strength / baseline[plane]
             m = C.scale_strength(geo, s_F)
             vec, sign = _direction_vector(direction, dominant)
-            sols = {st: C.estimate_activations(m, st) for st in ("relaxed", "cocontracted")}
+            terms = C.balance_terms(m)
+            sols = {st: C.estimate_activations(m, st, terms=terms) for st in ("relaxed", "cocontracted")}
             activations += [(row.subject, direction, st, sol) for st, sol in sols.items()]
             conds = [(f"{direction}_{st}", st, *mild_load(*cohort.forces[(row.subject, f"{direction}_{st}")].T, vec))
                      for st in ("relaxed", "cocontracted")]
