@@ -195,12 +195,6 @@ def body_jacobians(topology, o, W, C):
     return jnp.swapaxes(Jac, 1, 2)
 
 
-def frames_and_jacobians(model: Model, q: Q):
-    """Body frames ``R``, ``o`` and their geometric Jacobians ``J`` (:func:`body_jacobians`)."""
-    R, o, W, C = frames_and_axes(model, q)
-    return R, o, body_jacobians(model.topology, o, W, C)
-
-
 def gather(idx: tuple[int, ...], x):
     """x[idx] along the first axis, for a static index tuple."""
     return x[np.asarray(idx, dtype=np.int32)]
