@@ -163,7 +163,7 @@ def simulate_coupled(cm: CoupledModel, scenario: S.Scenario, options: S.Options 
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(coupled_vector_field), S.SOLVERS[options.solver](), t0=scenario.ts[0], t1=scenario.ts[-1],
         dt0=options.dt0, y0=y0, args=(cm, scenario, options), saveat=diffrax.SaveAt(ts=scenario.ts),
-        stepsize_controller=diffrax.PIDController(rtol=options.rtol, atol=options.atol),
+        stepsize_controller=options.controller(),
         max_steps=options.max_steps, throw=False,
         adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=options.max_steps))
     code = jnp.where(sol.result == diffrax.RESULTS.successful, 0,

@@ -219,6 +219,36 @@ def _number(x, what):
     return float(x)
 
 
+SOLVER_KEYS = ("name", "rtol", "atol", "max_steps", "pcoeff", "icoeff")
+
+
+def solver_options(solver, where: str) -> dict:
+    """``Options`` fields of a spec's ``solver`` (a name, or an object of :data:`SOLVER_KEYS`)."""
+    if isinstance(solver, str):
+        solver = {"name": solver}
+    if not isinstance(solver, dict) or set(solver) - set(SOLVER_KEYS):
+        raise ValueError(f"{where}: solver must be a name or {{{', '.join(SOLVER_KEYS)}}}, got {solver!r}")
+    out = {}
+    if "name" in solver:
+        out["solver"] = solver["name"]
+    for k in ("rtol", "atol", "icoeff"):
+        if k in solver:
+            v = _number(solver[k], f"{where}: solver.{k}")
+            if v <= 0:
+                raise ValueError(f"{where}: solver.{k} must be positive")
+            out[k] = v
+    if "pcoeff" in solver:
+        v = _number(solver["pcoeff"], f"{where}: solver.pcoeff")
+        if v < 0:
+            raise ValueError(f"{where}: solver.pcoeff must not be negative")
+        out["pcoeff"] = v
+    if "max_steps" in solver:
+        if isinstance(solver["max_steps"], bool) or not isinstance(solver["max_steps"], int) or solver["max_steps"] < 1:
+            raise ValueError(f"{where}: solver.max_steps must be a positive integer")
+        out["max_steps"] = solver["max_steps"]
+    return out
+
+
 def build_scenario(model, spec: dict, where: str = "scenario"):
     """Validate a scenario dict (DESIGN.md format) against ``model``.
 
@@ -359,24 +389,7 @@ def build_scenario(model, spec: dict, where: str = "scenario"):
         if _number(v, f"{where}: scale.{key}") <= 0:
             raise ValueError(f"{where}: scale.{key} must be positive, got {v}")
 
-    solver = spec.get("solver", {})
-    if isinstance(solver, str):
-        solver = {"name": solver}
-    if not isinstance(solver, dict) or set(solver) - {"name", "rtol", "atol", "max_steps"}:
-        raise ValueError(f"{where}: solver must be a name or {{name, rtol, atol, max_steps}}, got {solver!r}")
-    solver_opts = {}
-    if "name" in solver:
-        solver_opts["solver"] = solver["name"]
-    for k in ("rtol", "atol"):
-        if k in solver:
-            v = _number(solver[k], f"{where}: solver.{k}")
-            if v <= 0:
-                raise ValueError(f"{where}: solver.{k} must be positive")
-            solver_opts[k] = v
-    if "max_steps" in solver:
-        if not isinstance(solver["max_steps"], int) or solver["max_steps"] < 1:
-            raise ValueError(f"{where}: solver.max_steps must be a positive integer")
-        solver_opts["max_steps"] = solver["max_steps"]
+    solver_opts = solver_options(spec.get("solver", {}), where)
     options = Options(muscles=m.get("muscles", "rigid"), ligaments=m.get("ligaments", True),
                       bushings=m.get("bushings", False), gravity=m.get("gravity", True),
                       log_base=math.e if log_base == "e" else 10.0,

@@ -56,7 +56,9 @@ class Options:
         load_body: index of the body the external load acts on.
         free_torso: the torso is a free body (6 DOF) instead of fixed to ground.
         rtol, atol: step-size controller tolerances; max_steps: the solver's step budget.
-        solver: "tsit5" (default), "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
+        pcoeff, icoeff: the PID step-size controller's coefficients (diffrax's; the default 0, 1
+            is its integral controller).
+        solver: "tsit5" (default), "bosh3", "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
         dt0: first step (s). Explicit rather than diffrax's estimate, whose trial evaluation put
             NaNs into reverse-mode gradients; 1e-5 s is below this model's stability limit.
         adjoint: how reverse mode goes through the solver: "replay" (default; the accepted steps
@@ -78,6 +80,8 @@ class Options:
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 30_000
+    pcoeff: float = 0.0
+    icoeff: float = 1.0
     solver: str = "tsit5"
     dt0: float = 1e-5
     adjoint: str = "replay"
@@ -93,6 +97,13 @@ class Options:
             raise ValueError(f"solver must be one of {tuple(SOLVERS)}, got {self.solver!r}")
         if self.adjoint not in ADJOINTS:
             raise ValueError(f"adjoint must be one of {ADJOINTS}, got {self.adjoint!r}")
+        if not (self.pcoeff >= 0 and self.icoeff > 0):
+            raise ValueError(f"the step-size controller needs pcoeff >= 0 and icoeff > 0, got {self.pcoeff}, "
+                             f"{self.icoeff}")
+
+    def controller(self) -> diffrax.PIDController:
+        """The step-size controller these options select."""
+        return diffrax.PIDController(rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff)
 
 
 class State(eqx.Module):
@@ -360,7 +371,7 @@ def initial_state(model: Model, options: Options, scenario: Scenario) -> State:
     return State(q=q0, u=u0, fiber=eq.fT, torso=x0)
 
 
-SOLVERS = {"tsit5": diffrax.Tsit5, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
+SOLVERS = {"tsit5": diffrax.Tsit5, "bosh3": diffrax.Bosh3, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
            "kvaerno5": diffrax.Kvaerno5}
 
 
@@ -369,7 +380,7 @@ def _diffeqsolve(model: Model, scenario: Scenario, saveat: diffrax.SaveAt, optio
     return diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field), SOLVERS[options.solver](), t0=scenario.ts[0], t1=scenario.ts[-1],
         dt0=options.dt0, y0=y0, args=(model, scenario, options), saveat=saveat,
-        stepsize_controller=diffrax.PIDController(rtol=options.rtol, atol=options.atol),
+        stepsize_controller=options.controller(),
         max_steps=options.max_steps, throw=False,
         # Reverse mode through diffrax's own adjoint stores every step (checkpoints = max_steps):
         # recomputing the forward pass from sparse checkpoints rounds differently, flips

@@ -143,16 +143,17 @@ def scenarios(base: Model, runs: list[Run]) -> Scenario:
 
 
 # Typical solver steps per condition (embedded cohort, rigid tendons, 2026-12-14): they only decide
-# which runs share a vmapped group of lanes (neckjax.sweep.lane_order), never a result.
+# how the runs are shared out over the devices and in which order they queue (neckjax.sweep.queue_order),
+# never a result.
 TYPICAL_STEPS = {"extension_relaxed": 2600, "extension_cocontracted": 4500, "lateral_relaxed": 1000,
                  "lateral_cocontracted": 1300, "football_extension": 12000, "football_lateral": 12000}
 
 
 def _integrate(models, scenarios, options, runs, devices=None):
-    """Every run in groups of 8 lanes (CPU) sharded over the local devices, runs of similar cost
-    together (a vmapped group steps all its runs as often as its slowest needs; the football
-    impacts need several times the steps of the mild ones); a run's result depends on the lane
-    width only (:func:`neckjax.sweep.integrate_lanes`). Trajectories in the order of ``runs``."""
+    """Every run, as one queue per local device on 8 vmapped lanes (CPU), the dearest first and the
+    devices given equal work by the typical steps of each condition (the football impacts need
+    several times the steps of the mild ones); a run's result depends on the lane width only
+    (:func:`neckjax.sweep.integrate_lanes`). Trajectories in the order of ``runs``."""
     from .sweep import integrate_lanes
 
     out = integrate_lanes(models, scenarios, options, keys=[r.condition for r in runs],

@@ -274,22 +274,9 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
 
 
 def _solver_options(solver, where):
-    if not isinstance(solver, dict) or set(solver) - {"name", "rtol", "atol", "max_steps"}:
-        raise ValueError(f"{where}: solver must be an object {{name, rtol, atol, max_steps}}")
-    out = {}
-    if "name" in solver:
-        out["solver"] = solver["name"]
-    for k in ("rtol", "atol"):
-        if k in solver:
-            v = solver[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise ValueError(f"{where}: solver.{k} must be a positive number")
-            out[k] = float(v)
-    if "max_steps" in solver:
-        if isinstance(solver["max_steps"], bool) or not isinstance(solver["max_steps"], int) or solver["max_steps"] < 1:
-            raise ValueError(f"{where}: solver.max_steps must be a positive integer")
-        out["max_steps"] = solver["max_steps"]
-    return out
+    from .io import solver_options
+
+    return solver_options(solver, where)
 
 
 # --- precision ------------------------------------------------------------------------------------
@@ -366,38 +353,36 @@ TRAJECTORY_FIELDS = ("ts", "q", "u", "fiber", "result", "num_steps")
 
 
 def make_kernel(options, mesh, impulses: bool, ts, lanes: int, trajectories: bool = False):
-    """jit(shard_map(simulate + summarise)) over the mesh's ``batch`` axis (``trajectories``: the
+    """jit(shard_map(integrate + summarise)) over the mesh's ``batch`` axis (``trajectories``: the
     solutions themselves, as a dict of :data:`TRAJECTORY_FIELDS`, instead of the summaries).
 
-    Each device integrates its shard as a loop over groups of ``lanes`` impacts, each group one
-    vmapped solve. The vectorised code of a group depends on its width (XLA reduces in a
+    The kernel takes ``(models, scenarios, counts)``: each device integrates the first
+    ``counts[d]`` impacts of its shard (the rest are padding, never integrated) as one queue on
+    ``lanes`` vmapped lanes (:func:`neckjax.refill.integrate_queue`: a lane that finishes an
+    impact takes the next). The vectorised code depends on the lane width (XLA reduces in a
     different order at another batch size, and this stability-limited solve turns last-bit
     differences into other step decisions), so a fixed width is what makes an impact's result
-    independent of the chunk size, the number of devices and the number of processes.
+    independent of the chunk size, its place in the queue, the number of devices and of processes.
     The output times ``ts`` (shared by every impact of a sweep) are a compile-time constant.
     """
-    import equinox as eqx
     import jax
-    import jax.numpy as jnp
     from jax.sharding import PartitionSpec as P
 
-    from .simulate import _solve
+    from .refill import integrate_queue
+    from .simulate import Trajectory
 
     ts = np.asarray(ts)
 
-    def one(ms):
-        m, s = ms
-        s = eqx.tree_at(lambda x: x.ts, s, jnp.asarray(ts, s.ts.dtype))
-        traj = _solve(m, s, options)  # simulate_batch's kernel
-        if trajectories:  # (empty fields, e.g. rigid tendons' fiber states, do not pass lax.map's batching)
+    def local(models, scenarios, counts):
+        ys, ts_saved, result, num_steps = integrate_queue(models, scenarios, options, lanes, ts, n_run=counts[0])
+        traj = Trajectory(ts=ts_saved, q=ys.q, u=ys.u, fiber=ys.fiber, result=result, num_steps=num_steps)
+        if trajectories:  # (empty fields, e.g. rigid tendons' fiber states, are left out)
             return {f: getattr(traj, f) for f in TRAJECTORY_FIELDS if getattr(traj, f).size}
-        return summarise_one(m, s, traj, options, impulses)
+        return jax.lax.map(lambda a: summarise_one(*a, options, impulses), (models, scenarios, traj),
+                           batch_size=lanes)
 
-    def local(models, scenarios):
-        return jax.lax.map(one, (models, scenarios), batch_size=lanes)
-
-    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P("batch"), P("batch")), out_specs=P("batch"),
-                                 check_vma=False))  # no collectives inside; equinox error_if trips the check
+    return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P("batch"), P("batch"), P("batch")),
+                                 out_specs=P("batch"), check_vma=False))  # no collectives inside
 
 
 def device_mesh(devices=None):
@@ -468,9 +453,10 @@ def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: in
         from .executables import compile_cached
 
         kernel = make_kernel(plan.options, mesh, impulses, ts, lanes)
-        disk_key = f"sweep kernel|{plan.options!r}|{impulses}|{ts.tobytes().hex()}|{ts.dtype.str}|{lanes}"
-        _COMPILED[key] = compile_cached(kernel, (_to_global(m, mesh), _to_global(s, mesh)), disk_key,
-                                        list(mesh.devices.flat))
+        disk_key = f"sweep queue kernel|{plan.options!r}|{impulses}|{ts.tobytes().hex()}|{ts.dtype.str}|{lanes}"
+        counts = np.full(mesh.devices.size, chunk // mesh.devices.size, dtype=np.int32)
+        _COMPILED[key] = compile_cached(kernel, (_to_global(m, mesh), _to_global(s, mesh), _to_global(counts, mesh)),
+                                        disk_key, list(mesh.devices.flat))
     compiled = _COMPILED[key]
     per = None
     try:
@@ -500,54 +486,56 @@ def predicted_steps(plan: Plan, indices, seen: dict, prior: dict | None = None) 
     return out
 
 
-def lane_order(costs, keys, n_dev: int, lanes: int) -> np.ndarray:
-    """Chunk slot of every lane: ``order[pos]`` = index into the chunk's impacts.
+def queue_order(costs, keys, n_dev: int, slots: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(order, counts)``: the chunk slot of every impact (``order[pos]`` = index into ``costs``)
+    and the number of impacts each device integrates.
 
-    A vmapped group steps all its lanes until its slowest impact is done, so impacts of similar
-    cost should share a group, and every device should get the same amount of work. ``costs``
-    (predicted solver steps, None where unknown) sort the impacts, most expensive first; without
-    any, ``keys`` (e.g. the condition) gather like impacts together. Groups of ``lanes``
-    consecutive impacts are then handed to the devices, the most expensive group to the least
-    loaded device that still has room (each device holds chunk / n_dev lanes). The order does not
-    change any impact's result: the lanes of a group do not interact, only its width shapes the
-    vectorised code (tested).
+    Each device holds ``slots`` positions and integrates its impacts as one queue on a few lanes
+    (:func:`neckjax.refill.integrate_queue`), so every device should get the same amount of work
+    and its dearest impacts should come first (the queue then runs dry evenly). ``costs``
+    (predicted solver steps, None where unknown) sort the impacts, most expensive first, each to
+    the least loaded device that still has room; without any, ``keys`` (e.g. the condition) gather
+    like impacts together and the devices take turns. Positions beyond ``len(costs)`` impacts are
+    padding: they come last on their device and are not integrated (``counts``). The order does
+    not change any impact's result, only the lane width shapes the vectorised code (tested).
     """
     n = len(keys)
+    if n > n_dev * slots:
+        raise ValueError(f"{n} impacts do not fit {n_dev} devices x {slots} slots")
     known = [c for c in costs if c is not None]
     if known:
         fill = float(np.mean(known))
         c = np.array([fill if x is None else x for x in costs], dtype=float)
         first = sorted(range(n), key=lambda j: (-c[j], keys[j], j))
     else:
-        c = None
+        c = np.ones(n)
         first = sorted(range(n), key=lambda j: (keys[j], j))
-    groups = [first[g * lanes:(g + 1) * lanes] for g in range(n // lanes)]
-    per_dev = len(groups) // n_dev
-    cost = [max(c[j] for j in g) if c is not None else 1.0 for g in groups]
-    load, slots = [0.0] * n_dev, [[] for _ in range(n_dev)]
-    for g in sorted(range(len(groups)), key=lambda g: (-cost[g], g)):
-        d = min((d for d in range(n_dev) if len(slots[d]) < per_dev), key=lambda d: (load[d], d))
-        slots[d].append(g)
-        load[d] += cost[g]
-    return np.array([j for d in range(n_dev) for g in slots[d] for j in groups[g]], dtype=np.int64)
+    load, queues = [0.0] * n_dev, [[] for _ in range(n_dev)]
+    for j in first:
+        d = min((d for d in range(n_dev) if len(queues[d]) < slots), key=lambda d: (load[d], d))
+        queues[d].append(j)
+        load[d] += c[j]
+    counts = np.array([len(q) for q in queues], dtype=np.int32)
+    pad = iter(range(n, n_dev * slots))
+    order = [j for q in queues for j in q + [next(pad) for _ in range(slots - len(q))]]
+    return np.array(order, dtype=np.int64), counts
 
 
-def pack_lanes(items: list, costs: list, keys: list, chunk: int, n_dev: int, lanes: int):
-    """``(padded, order)``: ``items`` filled up to ``chunk`` with copies of the cheapest one (by
-    ``costs``; the last one when none is known) and the lane order of :func:`lane_order`, so that
-    lane ``pos`` runs ``padded[order[pos]]``."""
-    cheap = min(range(len(items)), key=lambda j: (costs[j] is None, costs[j] or 0.0, -j))
-    k = chunk - len(items)
-    order = lane_order(list(costs) + [costs[cheap]] * k, list(keys) + [keys[cheap]] * k, n_dev, lanes)
-    return list(items) + [items[cheap]] * k, order
+def pack_queues(items: list, costs: list, keys: list, chunk: int, n_dev: int):
+    """``(padded, order, counts)``: ``items`` filled up to ``chunk`` with copies of the last one
+    (padding, not integrated), and the slot order and per-device counts of :func:`queue_order`,
+    so that slot ``pos`` holds ``padded[order[pos]]``."""
+    order, counts = queue_order(list(costs), list(keys), n_dev, chunk // n_dev)
+    return list(items) + [items[-1]] * (chunk - len(items)), order, counts
 
 
 def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | None = None, devices=None):
-    """Integrate stacked runs (models and scenarios along a leading axis, one output grid) in
-    groups of ``lanes`` packed by ``costs`` / ``keys`` (:func:`lane_order`) and sharded over
-    ``devices`` (default: the local devices); the trajectories (numpy, a dict of
-    :data:`TRAJECTORY_FIELDS`) come back in the input order. As in a sweep, a run's result depends
-    on the lane width only, not on the other runs, their order or the number of devices."""
+    """Integrate stacked runs (models and scenarios along a leading axis, one output grid) as
+    one queue per device on ``lanes`` lanes, shared out by ``costs`` / ``keys``
+    (:func:`queue_order`) over ``devices`` (default: the local devices); the trajectories (numpy,
+    a dict of :data:`TRAJECTORY_FIELDS`) come back in the input order. As in a sweep, a run's
+    result depends on the lane width only, not on the other runs, their order or the number of
+    devices."""
     import jax
 
     from .executables import compile_cached
@@ -556,16 +544,17 @@ def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | N
     mesh = device_mesh(devices)
     n = len(keys)
     lanes = lanes or AUTO_LANES.get(devices[0].platform, AUTO_LANES["cpu"])
-    width = len(devices) * lanes
-    chunk = -(-n // width) * width
-    padded, order = pack_lanes(list(range(n)), list(costs) if costs is not None else [None] * n, list(keys), chunk,
-                               len(devices), lanes)
+    chunk = -(-n // len(devices)) * len(devices)
+    padded, order, counts = pack_queues(list(range(n)), list(costs) if costs is not None else [None] * n,
+                                        list(keys), chunk, len(devices))
     rows = np.asarray([padded[j] for j in order])
     take = lambda x: np.asarray(x)[rows]  # noqa: E731
-    args = (_to_global(jax.tree.map(take, models), mesh), _to_global(jax.tree.map(take, scenarios), mesh))
+    args = (_to_global(jax.tree.map(take, models), mesh), _to_global(jax.tree.map(take, scenarios), mesh),
+            _to_global(counts, mesh))
     ts = np.asarray(scenarios.ts[0])
     kernel = make_kernel(options, mesh, False, ts, lanes, trajectories=True)
-    program = compile_cached(kernel, args, f"trajectory kernel|{options!r}|{ts.tobytes().hex()}|{lanes}", devices)
+    program = compile_cached(kernel, args, f"trajectory queue kernel|{options!r}|{ts.tobytes().hex()}|{lanes}",
+                             devices)
     out = jax.device_get(program(*args))
     back = np.argsort(order)
     out = {k: np.asarray(v)[back][:n] for k, v in out.items()}
@@ -701,11 +690,11 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
             raise ValueError(f"{out}: holds a different sweep (spec hash {meta.get('spec_hash')}, this spec {h}); "
                              "choose another --out")
         chunk, lanes, resumed = int(meta["chunk"]), int(meta["lanes"]), True
-    elif auto:  # as many lanes per device as memory and MAX_AUTO_CHUNK allow, no more than the sweep needs
+    elif auto:  # as many impacts per device as memory and MAX_AUTO_CHUNK allow, no more than the sweep needs
         budget, _ = memory_budget_bytes()
-        groups = max(1, min(MAX_AUTO_CHUNK // (n_dev * lanes), int(budget // (lanes * _guess_bytes_per_impact(
-            plan, dtype, impulses))), math.ceil(n / (n_dev * lanes))))
-        chunk = groups * lanes * n_dev
+        slots = max(1, min(MAX_AUTO_CHUNK // n_dev, int(budget // _guess_bytes_per_impact(plan, dtype, impulses)),
+                           math.ceil(n / n_dev)))
+        chunk = slots * n_dev
     else:
         chunk = int(spec["chunk"])
     if jax.process_count() > 1:  # process 0 decides (it alone reads DIR)
@@ -714,14 +703,14 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         chunk, lanes, resumed = (int(x) for x in multihost_utils.broadcast_one_to_all(
             np.array([chunk, lanes, int(resumed)], dtype=np.int64)))
         resumed = bool(resumed)
-    if chunk % (n_dev * lanes):
-        raise ValueError(f"chunk ({chunk}) must be a multiple of devices x lanes ({n_dev} x {lanes})")
+    if chunk % n_dev:
+        raise ValueError(f"chunk ({chunk}) must be a multiple of the number of devices ({n_dev})")
     t0 = time.perf_counter()
     compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes)
     budget, budget_src = memory_budget_bytes()
     while (not resumed and auto and per_impact is not None and per_impact * (chunk // n_dev) > budget
-           and chunk > n_dev * lanes):
-        chunk = max(n_dev * lanes, (chunk // 2) // (n_dev * lanes) * (n_dev * lanes))
+           and chunk > n_dev):
+        chunk = max(n_dev, (chunk // 2) // n_dev * n_dev)
         compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes)
     t_compile = time.perf_counter() - t0
     n_chunks = math.ceil(n / chunk)
@@ -738,8 +727,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
     todo = [k for k in range(n_chunks) if not done[k]]
     if writer:
         mem = f", {per_impact / 2**20:.1f} MiB per impact ({budget_src})" if per_impact else ""
-        log(f"sweep: {n} impacts in {n_chunks} chunk(s) of {chunk} over {n_dev} device(s) x {chunk // n_dev // lanes} "
-            f"group(s) of {lanes} lanes "
+        log(f"sweep: {n} impacts in {n_chunks} chunk(s) of {chunk} over {n_dev} device(s), a queue of "
+            f"{chunk // n_dev} on {lanes} lanes each "
             f"({jax.process_count()} process(es)), {np.dtype(dtype)}; "
             f"{'program loaded' if getattr(compiled, 'loaded', False) else 'compiled'} in {t_compile:.1f} s{mem}; "
             f"{int(done.sum())} chunk(s) already done")
@@ -758,15 +747,16 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         tc = time.perf_counter()
         indices = [k * chunk + j for j in range(chunk)]
         real = [i for i in indices if i < n]
-        padded, order = pack_lanes(real, predicted_steps(plan, real, seen, prior),
-                                   [plan.runs[plan.impact(i)[1]].condition for i in real], chunk, n_dev, lanes)
+        padded, order, counts = pack_queues(real, predicted_steps(plan, real, seen, prior),
+                                            [plan.runs[plan.impact(i)[1]].condition for i in real], chunk, n_dev)
         if jax.process_count() > 1:  # process 0's order (it alone read the finished chunks' steps)
             from jax.experimental import multihost_utils
 
             order = np.asarray(multihost_utils.broadcast_one_to_all(order))
+            counts = np.asarray(multihost_utils.broadcast_one_to_all(counts))
             padded = [int(i) for i in multihost_utils.broadcast_one_to_all(np.asarray(padded, dtype=np.int64))]
         m, s = chunk_inputs(plan, [padded[j] for j in order], dtype)
-        res = _to_host(compiled(_to_global(m, mesh), _to_global(s, mesh)))
+        res = _to_host(compiled(_to_global(m, mesh), _to_global(s, mesh), _to_global(counts, mesh)))
         n_real = len(real)
         back = np.argsort(order)
         res = jax.tree.map(lambda x, n_real=n_real: np.asarray(x)[back][:n_real], res)

@@ -92,6 +92,14 @@ def test_rows_equal_direct_runs(model, tmp_path):
     assert abs(table.loc[4, "peak_omega_rad_s"] - table.loc[0, "peak_omega_rad_s"]) > 1e-6
 
 
+def test_solver_spec_reaches_the_options(model):
+    spec = small_spec(solver={"name": "bosh3", "pcoeff": 0.4, "icoeff": 0.3, "rtol": 1e-5})
+    opt = W.make_plan(model, spec, log=lambda *a: None).options
+    assert (opt.solver, opt.pcoeff, opt.icoeff, opt.rtol) == ("bosh3", 0.4, 0.3, 1e-5)
+    c = opt.controller()
+    assert (c.pcoeff, c.icoeff, c.rtol, c.atol) == (0.4, 0.3, 1e-5, opt.atol)
+
+
 def test_cast_to_float32(model):
     sc, _, _ = build_scenario(model, push("p", (-1.0, 0.0, 0.0)))
     m32, s32 = W.cast(model, jnp.float32), W.cast(sc, jnp.float32)
@@ -106,7 +114,10 @@ def test_cli_spec_errors(tmp_path, capsys):
              ({"cohort": "default", "conditions": ["sideways"]}, "unknown condition"),
              ({"cohort": "default", "scenarios": []}, "either"),
              ({"scenarios": [push("a", (1, 0, 0)), dict(push("b", (1, 0, 0)), t_end=0.04)]}, "output times"),
-             ({"scenarios": [push("a", (1, 0, 0))], "precision": "float16"}, "precision")]
+             ({"scenarios": [push("a", (1, 0, 0))], "precision": "float16"}, "precision"),
+             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"pcoeff": -0.1}}, "pcoeff must not be negative"),
+             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"icoeff": 0}}, "icoeff must be positive"),
+             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"name": "euler"}}, "solver must be one of")]
     for spec, msg in cases:
         p = tmp_path / "spec.json"
         p.write_text(json.dumps(spec))
@@ -132,19 +143,18 @@ def test_sweep_and_study_commands_make_one_host_device_per_core():
     assert sweep_host_devices(["sweep", "s.json"], {}, cores=1) is None
 
 
-def test_lane_order_packs_like_impacts_and_balances_devices():
-    # 8 impacts, 2 devices x 2 groups x 2 lanes; costs known: the two dearest share a group, and
-    # the dearest group goes to one device with the cheapest group beside it
+def test_queue_order_balances_devices_dearest_first():
+    # 8 impacts, 2 devices x 5 slots: the dearest first, each to the least loaded device with room
     costs = [100, 5000, 120, 4000, 900, 1000, 130, 110]
-    order = W.lane_order(costs, ["x"] * 8, n_dev=2, lanes=2)
-    assert sorted(order.tolist()) == list(range(8))
-    groups = [sorted(order[g * 2:(g + 1) * 2].tolist()) for g in range(4)]
-    assert [1, 3] in groups and [4, 5] in groups
-    dev = [sum(max(costs[j] for j in groups[g]) for g in (2 * d, 2 * d + 1)) for d in range(2)]
-    assert dev == [5000 + 110, 1000 + 130]  # {5000, 4000} beside the cheapest pair {110, 100}
-    # unknown costs: like keys together, each device the same number of groups
-    order = W.lane_order([None] * 8, list("abababab"), n_dev=2, lanes=2)
-    assert all(len({"abababab"[j] for j in order[g * 2:(g + 1) * 2]}) == 1 for g in range(4))
+    order, counts = W.queue_order(costs, ["x"] * 8, n_dev=2, slots=5)
+    assert sorted(order.tolist()) == list(range(10)) and counts.tolist() == [3, 5]
+    # device 0: 5000, 900, then 100 once device 1 is full; the two padding slots (8, 9) last
+    assert order.tolist() == [1, 4, 0, 8, 9, 3, 5, 6, 2, 7]
+    # unknown costs: like keys together, the devices taking turns
+    order, counts = W.queue_order([None] * 8, list("abababab"), n_dev=2, slots=4)
+    assert order.tolist() == [0, 4, 1, 5, 2, 6, 3, 7] and counts.tolist() == [4, 4]
+    with pytest.raises(ValueError, match="do not fit"):
+        W.queue_order([None] * 9, ["x"] * 9, n_dev=2, slots=4)
     # history: the same base run at the nearest computed scale point
     plan = W.Plan(base_model=None, options=None, runs=[W.BaseRun("", c, None, None) for c in "ab"],
                   points=[{}, {}, {}], scale_keys=())
@@ -153,17 +163,44 @@ def test_lane_order_packs_like_impacts_and_balances_devices():
     assert W.predicted_steps(plan, [0, 1], {}, prior={"a": 5}) == [5.0, None]
 
 
-def test_lane_order_does_not_change_results(model):
-    """The lanes of a group are independent: permuted inputs give the same outputs, bit for bit."""
+def test_queue_order_does_not_change_results(model):
+    """A run's result does not depend on its place in the queue or its lane: permuted inputs give
+    the same outputs, bit for bit, and padding slots are not integrated."""
     from jax.sharding import Mesh
 
     spec = small_spec()
     plan = W.make_plan(model, spec, log=lambda *a: None)
     mesh = Mesh(np.array(jax.devices()[:1]), ("batch",))
     compiled, _ = W.compile_chunk(plan, 4, jnp.float64, mesh, False, 2)
-    run = lambda idx: jax.device_get(compiled(*W.chunk_inputs(plan, idx, jnp.float64)))  # noqa: E731
+    run = lambda idx, k=4: jax.device_get(compiled(*W.chunk_inputs(plan, idx, jnp.float64),  # noqa: E731
+                                                   np.array([k], np.int32)))
     a, b = run([0, 1, 2, 3]), run([3, 0, 1, 2])
     back = np.argsort([3, 0, 1, 2])
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         assert np.array_equal(np.asarray(x), np.asarray(y)[back])
     assert len({int(s) for s in a["num_steps"]}) > 1  # the four impacts differ
+    c = run([0, 1, 2, 3], k=3)  # the last slot is padding
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(c)):
+        assert np.array_equal(np.asarray(x)[:3], np.asarray(y)[:3])
+    assert int(c["num_steps"][3]) == 0 and int(a["num_steps"][3]) > 0
+
+
+def test_queue_equals_vmapped_groups(model):
+    """Three runs queued on 2 lanes (a lane takes the third run when its first ends) give the
+    trajectories of diffrax's own vmapped solve of width 2, bit for bit."""
+    from neckjax.refill import integrate_queue
+
+    spec = small_spec()
+    plan = W.make_plan(model, spec, log=lambda *a: None)
+    idx = [0, 3, 4]
+    m, s = W.chunk_inputs(plan, idx, jnp.float64)
+    ts = np.asarray(s.ts[0])
+    ys, ts_saved, result, steps = jax.jit(lambda m, s: integrate_queue(m, s, plan.options, 2, ts))(m, s)
+    for j in range(3):
+        one = lambda x, j=j: np.stack([np.asarray(x)[j]] * 2)  # noqa: E731
+        traj = simulate_batch(jax.tree.map(one, m), jax.tree.map(one, s), plan.options, model_batched=True)
+        assert np.array_equal(np.asarray(ys.q[j]), np.asarray(traj.q[0]))
+        assert np.array_equal(np.asarray(ys.u[j]), np.asarray(traj.u[0]))
+        assert np.array_equal(np.asarray(ts_saved[j]), np.asarray(traj.ts[0]))
+        assert int(steps[j]) == int(traj.num_steps[0]) and int(result[j]) == 0
+    assert len({int(x) for x in steps}) == 3
