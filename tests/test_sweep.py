@@ -1,5 +1,6 @@
 """Sweeps: plan, rows, streaming and resume (in process, one device), spec errors."""
 
+import dataclasses
 import json
 
 import jax
@@ -204,3 +205,14 @@ def test_queue_equals_vmapped_groups(model):
         assert np.array_equal(np.asarray(ts_saved[j]), np.asarray(traj.ts[0]))
         assert int(steps[j]) == int(traj.num_steps[0]) and int(result[j]) == 0
     assert len({int(x) for x in steps}) == 3
+    # a step budget that the dearest run exceeds: it stops there (result 1, outputs +inf from then
+    # on, as diffrax leaves them) and the lane takes the next run, which is unaffected
+    opt = dataclasses.replace(plan.options, max_steps=int(np.sort(np.asarray(steps))[1]))
+    ys, ts_saved, result, steps2 = jax.jit(lambda m, s: integrate_queue(m, s, opt, 2, ts))(m, s)
+    assert sorted(np.asarray(result).tolist()) == [0, 0, 1]
+    for j in range(3):
+        one = lambda x, j=j: np.stack([np.asarray(x)[j]] * 2)  # noqa: E731
+        traj = simulate_batch(jax.tree.map(one, m), jax.tree.map(one, s), opt, model_batched=True)
+        assert np.array_equal(np.asarray(ys.q[j]), np.asarray(traj.q[0]))
+        assert np.array_equal(np.asarray(ts_saved[j]), np.asarray(traj.ts[0]))
+        assert int(steps2[j]) == int(traj.num_steps[0]) and int(result[j]) == int(traj.result[0])
