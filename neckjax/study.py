@@ -4,7 +4,8 @@
 relaxed and cocontracted activation sets, the four mild impacts (sagittal extension and coronal
 lateral flexion x relaxed and cocontracted; 30 ms zero-force pre-load, then 300 ms) and the two
 football impacts (15 ms half-sine, 2000 N peak at the head mass centre, cocontracted), integrates
-every run in vmapped groups of similar cost over the local devices, and analyses every run
+every run as one queue per local device on a few vmapped lanes (the dearest first), and analyses
+every run
 (:mod:`neckjax.analysis`).
 """
 
@@ -163,7 +164,8 @@ def _integrate(models, scenarios, options, runs, devices=None):
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
               log=print, moment_arms: str = "rigid"):
-    """Build, integrate (groups of lanes over the local devices) and analyse the whole study. Returns a dict of results.
+    """Build, integrate (a queue on vmapped lanes per local device) and analyse the whole study. Returns a dict of
+    results.
     ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.analyse_run`)."""
     if moment_arms not in A.MOMENT_ARMS:
         raise ValueError(f"moment_arms must be one of {A.MOMENT_ARMS}, got {moment_arms!r}")
@@ -172,7 +174,7 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     log(f"building {len(cohort.subjects)} subject models and activation sets...")
     runs, models, activations = build_runs(base, cohort, strength_reference, log=log)
     t_build = time.perf_counter() - t0
-    log(f"integrating {len(runs)} runs on {len(jax.local_devices())} device(s) in groups of similar cost "
+    log(f"integrating {len(runs)} runs on {len(jax.local_devices())} device(s), queued dearest first "
         f"({options.muscles} muscles, 80 ligaments)...")
     sc = scenarios(base, runs)
     mstack = stack([scale_model(m, {}) for m in models])
