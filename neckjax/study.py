@@ -5,8 +5,7 @@ relaxed and cocontracted activation sets, the four mild impacts (sagittal extens
 lateral flexion x relaxed and cocontracted; 30 ms zero-force pre-load, then 300 ms) and the two
 football impacts (15 ms half-sine, 2000 N peak at the head mass centre, cocontracted), integrates
 every run as one queue per local device on a few vmapped lanes (the dearest first), and analyses
-every run
-(:mod:`neckjax.analysis`).
+every run (:mod:`neckjax.analysis`).
 """
 
 from __future__ import annotations
