@@ -12,8 +12,8 @@ PID controller's ``init`` / ``adapt_step_size``, the same bookkeeping as diffrax
 ``ts`` interpolated inside each accepted step). Only the loop around them is written here,
 because diffrax's own loop cannot hand a lane a new run. A run's arithmetic is that of one lane
 of a vmapped group of width ``lanes``: it depends on that width only, not on the other runs, on
-its place in the queue or on the lane it lands in (tested), and agrees with ``simulate_batch``
-to rounding (tested).
+its place in the queue or on the lane it lands in, and its trajectory equals that of
+``simulate_batch`` at the same width bit for bit (both tested, ``tests/test_sweep.py``).
 """
 
 from __future__ import annotations

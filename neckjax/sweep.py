@@ -187,6 +187,7 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
     """Validate ``spec`` against the model and build every base run (no simulation)."""
     import jax
 
+    from .io import solver_options
     from .model import scale_mask, scale_model
     from .simulate import Options
 
@@ -261,22 +262,16 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
         runs = [BaseRun(subject=study_runs[k].subject, condition=study_runs[k].condition, model=models[k],
                         scenario=jax.tree.map(lambda x, j=j: x[j], scs), run=study_runs[k])
                 for j, k in enumerate(order)]
-        opts = Options(muscles=muscles, **_solver_options(solver, where))
+        opts = Options(muscles=muscles, **solver_options(solver, where))
         meta = {"source": "cohort", "cohort": cohort.metadata.get("name"),
                 "synthetic": bool(cohort.metadata.get("synthetic", False)), "t_end": float(t_end)}
     if solver and "scenarios" in spec:
         import dataclasses
 
-        opts = dataclasses.replace(opts, **_solver_options(solver, where))
+        opts = dataclasses.replace(opts, **solver_options(solver, where))
     log(f"sweep: {len(points)} scale point(s) x {len(runs)} base run(s) = {len(points) * len(runs)} impacts "
         f"({opts.muscles} muscles)")
     return Plan(base_model=base, options=opts, runs=runs, points=points, scale_keys=keys, meta=meta)
-
-
-def _solver_options(solver, where):
-    from .io import solver_options
-
-    return solver_options(solver, where)
 
 
 # --- precision ------------------------------------------------------------------------------------
