@@ -10,6 +10,12 @@ devices, ``XLA_FLAGS`` and ``EQX_ON_ERROR``, the versions of jax, jaxlib, equino
 the source of every neckjax module — and loads it on the next call with the same key. Any other
 change (a new neckjax source, another topology) is a new key and compiles afresh. An entry that
 cannot be read is compiled again; nothing is stored when the compilation cache is off.
+
+A program to be stored is compiled with JAX's persistent cache switched off: an executable that
+JAX read back from that cache serializes without all of its functions (it loads, then fails when
+run with ``NOT_FOUND: Function ... not found``), which is what a new key over an unchanged program
+(e.g. after an edit elsewhere in neckjax) would otherwise store. A stored program that fails so
+on its first call anyway is compiled afresh, replaced, and the call repeated.
 """
 
 from __future__ import annotations
@@ -72,8 +78,9 @@ def program_key(key: str, args, devices) -> str:
 class CachedProgram:
     """A compiled program of pytree arguments; call it like the jitted function it came from."""
 
-    def __init__(self, compiled, treedef, loaded: bool):
+    def __init__(self, compiled, treedef, loaded: bool, recompile=None):
         self.compiled, self._treedef, self.loaded = compiled, treedef, loaded
+        self._recompile = recompile  # loaded programs: compile afresh if the stored one cannot run
 
     def __call__(self, *args):
         import jax
@@ -81,7 +88,18 @@ class CachedProgram:
         leaves, treedef = jax.tree.flatten(args)
         if treedef != self._treedef:
             raise ValueError("arguments of another structure than the program was compiled for")
-        return self.compiled(*leaves)
+        if self._recompile is None:
+            return self.compiled(*leaves)
+        try:
+            out = self.compiled(*leaves)
+            jax.block_until_ready(out)
+        except jax.errors.JaxRuntimeError as e:
+            if "NOT_FOUND" not in str(e):
+                raise
+            self.compiled, self.loaded = self._recompile(), False
+            out = self.compiled(*leaves)
+        self._recompile = None
+        return out
 
     def memory_analysis(self):
         return self.compiled.memory_analysis()
@@ -106,22 +124,36 @@ def compile_cached(fn, args: tuple, key: str, devices, directory: Path | None = 
 
             payload, in_tree, out_tree = pickle.loads(path.read_bytes())
             return CachedProgram(deserialize_and_load(payload, in_tree, out_tree, execution_devices=list(devices)),
-                                 treedef, loaded=True)
+                                 treedef, loaded=True, recompile=lambda: _compile_and_store(flat, leaves, path))
         except Exception:  # noqa: BLE001  (unreadable or stale entry: compile again and replace it)
             pass
-    compiled = flat.lower(*leaves).compile()
-    if path is not None:
-        try:
-            from jax.experimental.serialize_executable import serialize
+    return CachedProgram(_compile_and_store(flat, leaves, path), treedef, loaded=False)
 
-            payload, in_tree, out_tree = serialize(compiled)
-            if pickle.loads(pickle.dumps(out_tree)) != out_tree:  # e.g. equinox modules: return plain containers
-                raise ValueError("the program's output structure does not survive pickling")
-            blob = pickle.dumps((payload, in_tree, out_tree))
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_bytes(blob)
-            os.replace(tmp, path)
-        except Exception:  # noqa: BLE001  (not serializable here, or no room: the program still runs)
-            pass
-    return CachedProgram(compiled, treedef, loaded=False)
+
+def _compile_and_store(flat, leaves, path: Path | None):
+    """Compile ``flat`` for ``leaves``; with a ``path``, afresh (not from JAX's persistent cache,
+    whose executables do not serialize whole) and stored there."""
+    import jax
+
+    if path is None:
+        return flat.lower(*leaves).compile()
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        compiled = flat.lower(*leaves).compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)
+    try:
+        from jax.experimental.serialize_executable import serialize
+
+        payload, in_tree, out_tree = serialize(compiled)
+        if pickle.loads(pickle.dumps(out_tree)) != out_tree:  # e.g. equinox modules: return plain containers
+            raise ValueError("the program's output structure does not survive pickling")
+        blob = pickle.dumps((payload, in_tree, out_tree))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
+    except Exception:  # noqa: BLE001  (not serializable here, or no room: the program still runs)
+        pass
+    return compiled

@@ -67,3 +67,66 @@ def test_repeated_sweep_command_loads_its_program(tmp_path):
         assert ("loaded" in r.stderr) == (out == "b"), r.stderr
     assert len(list((tmp_path / "cache" / "executables").glob("*.bin"))) == 1
     assert (tmp_path / "a" / "results.csv").read_bytes() == (tmp_path / "b" / "results.csv").read_bytes()
+
+
+STEP = r'''
+import pickle, sys
+import jax
+import jax.numpy as jnp
+import numpy as np
+from neckjax.executables import compile_cached, program_key
+
+cache, mode = sys.argv[1], sys.argv[2]
+jax.config.update("jax_compilation_cache_dir", cache)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+@jax.jit
+def program(x):
+    return {"y": jnp.cumsum(jnp.sin(x) * jnp.arange(x.shape[0])) + jnp.float32(1.5)}
+
+args = (jnp.linspace(-1.0, 1.0, 7, dtype=jnp.float32),)
+ref = np.cumsum(np.sin(np.asarray(args[0])) * np.arange(7)) + 1.5
+exe = __import__("pathlib").Path(cache) / "executables"
+leaves, treedef = jax.tree.flatten(args)
+flat = jax.jit(lambda *xs: program(*jax.tree.unflatten(treedef, xs)))  # as compile_cached lowers it
+if mode == "jax-cache":  # JAX's persistent cache holds the program, neckjax's store does not
+    flat.lower(*leaves).compile()
+elif mode == "broken":  # what storing an executable read back from JAX's cache gives
+    from jax.experimental.serialize_executable import serialize
+    payload, i, o = serialize(flat.lower(*leaves).compile())
+    exe.mkdir(exist_ok=True)
+    (exe / f"{program_key('k', args, jax.devices()[:1])}.bin").write_bytes(pickle.dumps((payload, i, o)))
+else:
+    p = compile_cached(program, args, "k", jax.devices()[:1])
+    y = np.asarray(p(*args)["y"])
+    assert np.allclose(y, ref, rtol=1e-6), (y, ref)
+    print("loaded" if p.loaded else "compiled")
+'''
+
+
+def _step(tmp_path, mode):
+    script = tmp_path / "step.py"
+    script.write_text(STEP)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    r = subprocess.run([sys.executable, str(script), str(tmp_path / "cache"), mode], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout.strip()
+
+
+def test_program_in_jax_cache_is_stored_whole(tmp_path):
+    """A program JAX's persistent cache already holds (a new key over an unchanged program, as after
+    an edit elsewhere in neckjax) is compiled afresh for storing, so that the next process can run it:
+    an executable read back from JAX's cache serializes without all its functions."""
+    _step(tmp_path, "jax-cache")
+    assert _step(tmp_path, "use") == "compiled"
+    assert _step(tmp_path, "use") == "loaded"
+
+
+def test_stored_program_that_cannot_run_is_compiled_again(tmp_path):
+    """A stored program that loads but fails on its first call (NOT_FOUND) is compiled afresh, the
+    call repeated and the entry replaced."""
+    _step(tmp_path, "jax-cache")
+    _step(tmp_path, "broken")
+    assert _step(tmp_path, "use") == "compiled"
+    assert _step(tmp_path, "use") == "loaded"
