@@ -14,8 +14,11 @@ cannot be read is compiled again; nothing is stored when the compilation cache i
 A program to be stored is compiled with JAX's persistent cache switched off: an executable that
 JAX read back from that cache serializes without all of its functions (it loads, then fails when
 run with ``NOT_FOUND: Function ... not found``), which is what a new key over an unchanged program
-(e.g. after an edit elsewhere in neckjax) would otherwise store. A stored program that fails so
-on its first call anyway is compiled afresh, replaced, and the call repeated.
+(e.g. after an edit elsewhere in neckjax) would otherwise store. A fresh compilation can serialize
+so too when the process has already run programs read back from JAX's cache (seen with the
+balance terms of :mod:`neckjax.cohort`, which are therefore not kept here; the sweep's kernel
+has run whole). So a stored program that fails on its first call with ``NOT_FOUND`` is compiled
+afresh, stored again, and the call repeated: such an entry costs a compilation, never a result.
 """
 
 from __future__ import annotations
