@@ -71,6 +71,8 @@ def test_repeated_sweep_command_loads_its_program(tmp_path):
 
 STEP = r'''
 import pickle, sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,7 +88,7 @@ def program(x):
 
 args = (jnp.linspace(-1.0, 1.0, 7, dtype=jnp.float32),)
 ref = np.cumsum(np.sin(np.asarray(args[0])) * np.arange(7)) + 1.5
-exe = __import__("pathlib").Path(cache) / "executables"
+exe = Path(cache) / "executables"
 leaves, treedef = jax.tree.flatten(args)
 flat = jax.jit(lambda *xs: program(*jax.tree.unflatten(treedef, xs)))  # as compile_cached lowers it
 if mode == "jax-cache":  # JAX's persistent cache holds the program, neckjax's store does not
