@@ -29,6 +29,7 @@ subject (they are visual only).
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -65,14 +66,51 @@ def ligament_curve(osim, toe_strain: float, E_toe: float, E_lin: float):
     return f
 
 
-def add_model_ligaments(osim, omodel, model) -> int:
-    """Add the model's ligament elements (its own, possibly scaled, parameters) as ``Ligament`` forces."""
+def rate_ligament_expression(rest_length: float, area: float, toe_strain: float, E_toe: float, E_lin: float,
+                             m_rate: float, log_base: float = math.e) -> str:
+    """Eq. 1-4 as the expression of an OpenSim ``ExpressionBasedPointToPointForce`` (tension > 0)
+    in its variables ``d`` (length, m) and ``ddot`` (lengthening speed, m/s): the exact law of
+    :func:`neckjax.forces.ligament.ligament_force`, kinks included."""
+    from .forces.ligament import QUASI_STATIC_RATE
+
+    def c(x):  # a constant in full precision, in parentheses (Lepton reads 1e-05 and unary minus)
+        return f"({float(x)!r})"
+
+    eps = f"(d/{c(rest_length)}-1)"
+    f_l = f"{c(area)}*({c(E_toe)}*max({eps},0)+{c(E_lin - E_toe)}*max({eps}-{c(toe_strain)},0))"
+    v0 = c(QUASI_STATIC_RATE)
+    f_v = f"(1+{c(m_rate / math.log(log_base))}*log(max(ddot,{v0})/{v0}))"
+    return f"{f_l}*{f_v}"
+
+
+def rate_ligament_force(osim, name, body1, p1, body2, p2, **law):
+    """One ligament element as an OpenSim ``ExpressionBasedPointToPointForce`` with the
+    rate-dependent law (``law``: the keywords of :func:`rate_ligament_expression`)."""
+    f = osim.ExpressionBasedPointToPointForce()
+    f.setName(name)
+    f.setBody1Name(body1)
+    f.setBody2Name(body2)
+    f.setPoint1(osim.Vec3(*map(float, p1)))
+    f.setPoint2(osim.Vec3(*map(float, p2)))
+    f.setExpression(rate_ligament_expression(**law))
+    return f
+
+
+def add_model_ligaments(osim, omodel, model, rate: bool = False, log_base: float = math.e) -> int:
+    """Add the model's ligament elements (its own, possibly scaled, parameters): ``Ligament`` forces
+    with the quasi-static law, or (``rate``) ``ExpressionBasedPointToPointForce``s with eq. 1-4."""
     t, L = model.topology, model.ligaments
     arr = {k: np.asarray(getattr(L, k), float) for k in ("p1", "p2", "rest_length", "area", "toe_strain",
-                                                          "E_toe", "E_lin")}
+                                                          "E_toe", "E_lin", "m_rate")}
     bodies = omodel.getBodySet()
     for k, name in enumerate(t.ligament_names):
         b1, b2 = (t.body_names[i] for i in t.ligament_bodies[k])
+        if rate:
+            omodel.addForce(rate_ligament_force(
+                osim, name, b1, arr["p1"][k], b2, arr["p2"][k], rest_length=arr["rest_length"][k],
+                area=arr["area"][k], toe_strain=arr["toe_strain"][k], E_toe=arr["E_toe"][k],
+                E_lin=arr["E_lin"][k], m_rate=arr["m_rate"][k], log_base=log_base))
+            continue
         lig = osim.Ligament()
         lig.setName(name)
         lig.set_resting_length(float(arr["rest_length"][k]))

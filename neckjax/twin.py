@@ -8,6 +8,7 @@ the masses and inertias of the chosen bodies table set, coordinate clamping off.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -95,24 +96,33 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None, exported
 
     Supports what both simulators share: muscles none/rigid/compliant (DeGroote-Fregly, activation
     dynamics ignored, constant activation), bushings on/off, gravity, a point load on a body in the
-    ground frame, locked coordinates. Ligaments have no OpenSim counterpart with the paper's rate
-    law: they must be off or quasi-static (``ligament_rate`` false). ``exported``: the model is a
-    ``python -m neckjax export-osim`` file, which already holds its ligaments and muscles.
+    ground frame, locked coordinates, ligaments off, quasi-static (``ligament_rate`` false: OpenSim
+    ``Ligament``s) or rate-dependent (the default, as in neckjax: ``ExpressionBasedPointToPointForce``s
+    with eq. 1-4, the exact law — not ``smooth_ligaments``). ``exported``: the
+    model is a ``python -m neckjax export-osim`` file, which already holds its ligaments (of the law
+    it was exported with, which must be the scenario's) and muscles.
     """
     osim = _osim()
     opts = spec.get("model", {})
-    if opts.get("ligaments", True) and opts.get("ligament_rate", True):
-        raise ValueError("the OpenSim twin has no rate-dependent ligaments: set model.ligaments false "
-                         "or model.ligament_rate false")
+    rate = bool(opts.get("ligament_rate", True))
+    if opts.get("ligaments", True) and opts.get("smooth_ligaments", False):
+        raise ValueError("the OpenSim twin has the exact ligament law only, not model.smooth_ligaments")
     if opts.get("ligaments", True) and not exported:
-        add_ligaments(model)
+        add_ligaments(model, rate=rate, log_base=math.e if opts.get("log_base", "e") == "e" else 10.0)
+    if opts.get("ligaments", True) and exported:
+        fs = model.getForceSet()
+        kinds = {fs.get(i).getConcreteClassName() for i in range(fs.getSize())}
+        have = "ExpressionBasedPointToPointForce" if rate else "Ligament"
+        if have not in kinds:
+            raise ValueError(f"the exported model has no {have} forces: export it with"
+                             f"{'' if rate else 'out'} --ligament-rate for model.ligament_rate {rate}")
     mode = opts.get("muscles", "rigid")
     fs = m_forces = model.getForceSet()  # noqa: F841
     for i in range(fs.getSize()):
         f = fs.get(i)
         if f.getConcreteClassName() == "BushingForce":
             f.set_appliesForce(bool(opts.get("bushings", False)))
-        if f.getConcreteClassName() == "Ligament":
+        if f.getConcreteClassName() in ("Ligament", "ExpressionBasedPointToPointForce"):
             f.set_appliesForce(bool(opts.get("ligaments", True)))
     if mode == "none":
         for i in range(m_forces.getSize()):
@@ -152,10 +162,8 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None, exported
         point = load.get("point", "com")
         p = body.getMassCenter() if point == "com" else osim.Vec3(*point)
         pf.setPointFunctions(osim.Constant(p.get(0)), osim.Constant(p.get(1)), osim.Constant(p.get(2)))
-        t = list(load["t"])
-        fx = [f[0] for f in load["force"]]
-        fy = [f[1] for f in load["force"]]
-        fz = [f[2] for f in load["force"]]
+        t, force = _zero_outside(load["t"], load["force"])
+        fx, fy, fz = (list(force[:, k]) for k in range(3))
         funcs = [osim.PiecewiseLinearFunction() for _ in range(3)]
         for fn, vals in zip(funcs, (fx, fy, fz)):
             for ti, v in zip(t, vals):
@@ -176,6 +184,21 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None, exported
             model.getCoordinateSet().get(k[:-6]).setDefaultSpeedValue(float(v))
         else:
             model.getCoordinateSet().get(k).setDefaultValue(float(v))
+
+
+LOAD_EDGE = 1e-9  # s: the ramp that stands for the load's jump to and from zero at its first and last sample
+
+
+def _zero_outside(t, force):
+    """Samples for an OpenSim ``PiecewiseLinearFunction`` (which extrapolates its end segments) that
+    give neckjax's load: linear between the samples, zero before the first and after the last
+    (a jump there becomes a ramp of ``LOAD_EDGE``; flat ends 1 s long stop the extrapolation)."""
+    t, force = list(map(float, t)), np.asarray(force, float).reshape(len(t), 3)
+    zero = np.zeros((1, 3))
+    lead = [t[0] - 1.0] + ([t[0] - LOAD_EDGE] if np.any(force[0]) else [])
+    tail = ([t[-1] + LOAD_EDGE] if np.any(force[-1]) else []) + [t[-1] + 1.0]
+    f = np.concatenate([np.repeat(zero, len(lead), 0), force, np.repeat(zero, len(tail), 0)])
+    return lead + t + tail, f
 
 
 def _group_of(name):
@@ -225,20 +248,29 @@ def simulate_twin(spec: dict, osim_path=DEFAULT_OSIM, bodies_csv=PARAMS_DIR / "b
     return ts, q, u, time.perf_counter() - t0
 
 
-def add_ligaments(model, ligaments_csv=PARAMS_DIR / "ligaments.csv", scale: dict | None = None):
-    """Add the ligament elements as OpenSim ``Ligament`` forces (before ``initSystem``).
+def add_ligaments(model, ligaments_csv=PARAMS_DIR / "ligaments.csv", rate: bool = False, log_base: float = math.e):
+    """Add the ligament elements of ``ligaments_csv`` (before ``initSystem``).
 
-    OpenSim has no rate-dependent ligament: each element gets the quasi-static force-length law
-    (eq. 2-3) as ``pcsa_force * f(l / l0)`` with pcsa_force = A E_lin and f the piecewise-linear
-    curve through (0, 0), (1, 0), (1 + eps_toe, E_toe eps_toe / E_lin) and on with slope 1,
-    i.e. neckjax at m_rate = 0. ``scale``: optional per-column factors {column: array}.
+    ``rate`` false: OpenSim ``Ligament`` forces with the quasi-static force-length law (eq. 2-3),
+    ``pcsa_force * f(l / l0)`` with pcsa_force = A E_lin and f the piecewise-linear curve through
+    (0, 0), (1, 0), (1 + eps_toe, E_toe eps_toe / E_lin) and on with slope 1, i.e. neckjax at
+    m_rate = 0. ``rate`` true: the paper's rate-dependent law (eq. 1-4, the table's m_rate) as
+    ``ExpressionBasedPointToPointForce``s (OpenSim's ``Ligament`` has no rate dependence).
     """
+    from .export_osim import rate_ligament_force
+
     osim = _osim()
     lig = read_table(ligaments_csv, "ligaments")
     for r in lig.itertuples():
         l0 = r.rest_length_mm * 1e-3
         A = r.area_mm2 * 1e-6
         Et, El, et = r.E_toe_MPa * 1e6, r.E_lin_MPa * 1e6, r.toe_strain
+        p1, p2 = (r.x1_m, r.y1_m, r.z1_m), (r.x2_m, r.y2_m, r.z2_m)
+        if rate:
+            model.addForce(rate_ligament_force(osim, r.ligament, r.body1, p1, r.body2, p2, rest_length=l0, area=A,
+                                               toe_strain=et, E_toe=Et, E_lin=El, m_rate=r.m_rate,
+                                               log_base=log_base))
+            continue
         f = osim.PiecewiseLinearFunction()
         f.addPoint(0.0, 0.0)
         f.addPoint(1.0, 0.0)
@@ -250,8 +282,8 @@ def add_ligaments(model, ligaments_csv=PARAMS_DIR / "ligaments.csv", scale: dict
         L.set_pcsa_force(A * El)
         L.set_force_length_curve(f)
         path = L.updGeometryPath()
-        path.appendNewPathPoint(f"{r.ligament}_1", model.getBodySet().get(r.body1), osim.Vec3(r.x1_m, r.y1_m, r.z1_m))
-        path.appendNewPathPoint(f"{r.ligament}_2", model.getBodySet().get(r.body2), osim.Vec3(r.x2_m, r.y2_m, r.z2_m))
+        path.appendNewPathPoint(f"{r.ligament}_1", model.getBodySet().get(r.body1), osim.Vec3(*p1))
+        path.appendNewPathPoint(f"{r.ligament}_2", model.getBodySet().get(r.body2), osim.Vec3(*p2))
         model.addForce(L)
     return lig
 
