@@ -17,7 +17,8 @@ writes every parameter the neckjax model holds into it, so that the file is the 
 - the 80 ligament elements as OpenSim ``Ligament`` forces with the quasi-static force-length
   curve of eq. 3 (pcsa_force = A E_lin, a piecewise-linear curve of l / l0). OpenSim's
   ``Ligament`` has no rate dependence: the exported ligaments are neckjax's at m_rate = 0; the
-  file says so in a comment at its top;
+  file says so in a comment at its top. With ``--ligament-rate`` they are instead
+  ``ExpressionBasedPointToPointForce`` elements with the whole rate-dependent law (eq. 1-4);
 - the rotational bushings with the model's stiffness and damping (applied only with
   ``--bushings``, as neckjax's default is without them), gravity.
 
@@ -41,6 +42,9 @@ WELDED_INTO = {"ribcage": "spine", "rscapula": "spine", "lscapula": "spine", "rc
 RATE_NOTE = ("Exported by neckjax. Ligaments are OpenSim Ligament forces with the quasi-static "
              "force-length law (eq. 3 of Kuo et al.): OpenSim's Ligament has no rate dependence, so "
              "they equal neckjax's ligaments at m_rate = 0, not its rate-dependent law (eq. 4).")
+RATE_LAW_NOTE = ("Exported by neckjax. Ligaments are ExpressionBasedPointToPointForce elements with the "
+                 "rate-dependent law of Kuo et al. (eq. 1-4, the model's m_rate, logarithm base {base}), "
+                 "neckjax's exact (not smoothed) ligament law.")
 
 
 def euler_xyz_angles(R) -> np.ndarray:
@@ -142,7 +146,7 @@ def _set_frame(osim, frame, R, p):
 
 
 def build_osim_model(model, osim_path=None, muscles: str = "rigid", bushings: bool = False,
-                     meshes: bool = True):
+                     meshes: bool = True, ligament_rate: bool = False, log_base: float = math.e):
     """The OpenSim model (not yet initialised) of a neckjax :class:`~neckjax.model.Model`.
 
     Args:
@@ -151,6 +155,9 @@ def build_osim_model(model, osim_path=None, muscles: str = "rigid", bushings: bo
         muscles: "rigid" or "compliant" tendons (``ignore_tendon_compliance``).
         bushings: whether the rotational bushings apply their force.
         meshes: keep the visual meshes (False removes them).
+        ligament_rate: the ligaments with the rate-dependent law (eq. 1-4) as
+            ``ExpressionBasedPointToPointForce``s; false: quasi-static ``Ligament``s.
+        log_base: the base of eq. 4's logarithm (e or 10), with ``ligament_rate``.
     """
     from . import twin
 
@@ -262,7 +269,7 @@ def build_osim_model(model, osim_path=None, muscles: str = "rigid", bushings: bo
                 pp.setParentFrame(bset.get(body))
             pp.set_location(osim.Vec3(*map(float, marr["points"][g])))
     # --- ligaments, bushings, gravity, meshes -------------------------------------------------
-    add_model_ligaments(osim, om, model)
+    add_model_ligaments(osim, om, model, rate=ligament_rate, log_base=log_base)
     fs = om.getForceSet()
     k_b = {n: i for i, n in enumerate(t.bushing_names)}
     stiff, damp = np.asarray(model.bushings.stiffness, float), np.asarray(model.bushings.damping, float)
@@ -306,7 +313,7 @@ def mesh_files(om) -> list[str]:
     return out
 
 
-def osim_text(om) -> str:
+def osim_text(om, note: str = RATE_NOTE) -> str:
     """The model's XML with a comment at the top that says what the export holds."""
     import os
     import tempfile
@@ -321,11 +328,11 @@ def osim_text(om) -> str:
     head, sep, rest = text.partition("?>")
     if not sep:
         raise RuntimeError("OpenSim wrote no XML declaration")
-    return f"{head}?>\n<!-- {RATE_NOTE} -->{rest}"
+    return f"{head}?>\n<!-- {note} -->{rest}"
 
 
 def export_osim(model, out, osim_path=None, muscles: str = "rigid", bushings: bool = False,
-                meshes: bool = True) -> dict:
+                meshes: bool = True, ligament_rate: bool = False, log_base: float = math.e) -> dict:
     """Write ``model`` as an OpenSim model file ``out`` (and its meshes to ``out``'s ``Geometry/``).
 
     Returns a summary dict (counts, mesh files copied). Nothing is written when building fails.
@@ -339,8 +346,10 @@ def export_osim(model, out, osim_path=None, muscles: str = "rigid", bushings: bo
     src = Path(osim_path or twin.DEFAULT_OSIM)
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such file (the source .osim)")
-    om = build_osim_model(model, src, muscles=muscles, bushings=bushings, meshes=meshes)
-    text = osim_text(om)
+    om = build_osim_model(model, src, muscles=muscles, bushings=bushings, meshes=meshes,
+                          ligament_rate=ligament_rate, log_base=log_base)
+    text = osim_text(om, RATE_LAW_NOTE.format(base="e" if log_base == math.e else "10") if ligament_rate
+                     else RATE_NOTE)
     copied = []
     if meshes:
         found = {}
@@ -417,9 +426,11 @@ def _cmd_export_osim(args) -> int:
         model = subject_model(model, float(r["mass_kg"]), float(r["neck_length_m"]), str(r["sex"]))
     model = scale_model(model, {k: float(v) for k, v in scale.items()})
     info = export_osim(model, args.out, osim_path=args.osim, muscles=args.muscles, bushings=args.bushings,
-                       meshes=not args.no_meshes)
+                       meshes=not args.no_meshes, ligament_rate=args.ligament_rate)
+    lig = ("ExpressionBasedPointToPointForce ligaments (rate-dependent, eq. 1-4)" if args.ligament_rate else
+           "Ligament (quasi-static: OpenSim's Ligament has no rate dependence; --ligament-rate for eq. 1-4)")
     print(f"wrote {args.out}: {info['coordinates']} coordinates, {info['muscles']} DeGrooteFregly2016Muscle, "
-          f"{info['ligaments']} Ligament (quasi-static: OpenSim has no rate-dependent ligament), "
+          f"{info['ligaments']} {lig}, "
           f"{info['bushings']} bushings ({'on' if args.bushings else 'off'})"
           + (f"; copied {len(info['meshes_copied'])} mesh file(s) to {Path(args.out).parent / 'Geometry'}"
              if info["meshes_copied"] else ""))
@@ -431,8 +442,9 @@ def add_parser(subparsers) -> None:
         "export-osim", help="write the model (any subject, any scale) as an OpenSim 4.x .osim file",
         description="Write the neckjax model as an OpenSim 4.x model: the 20-DOF joints, the model's masses and "
                     "inertias, DeGrooteFregly2016 muscles and the 80 ligaments as OpenSim Ligament forces with "
-                    "the quasi-static force-length law (OpenSim has no rate-dependent ligament: they equal "
-                    "neckjax at m_rate = 0). Needs the opensim extra.")
+                    "the quasi-static force-length law (OpenSim's Ligament has no rate dependence: they equal "
+                    "neckjax at m_rate = 0), or with --ligament-rate as ExpressionBasedPointToPointForce "
+                    "elements with the rate-dependent law (eq. 1-4). Needs the opensim extra.")
     s.add_argument("--out", type=Path, required=True, help="output FILE.osim (meshes go to its folder's Geometry/)")
     s.add_argument("--scale", default=None,
                    help='scale factors as a JSON object (\'{"E_lin:ALL": 1.2}\') or a JSON file; keys as a '
@@ -443,5 +455,8 @@ def add_parser(subparsers) -> None:
     s.add_argument("--muscles", choices=("rigid", "compliant"), default="rigid", help="tendon model")
     s.add_argument("--bushings", action="store_true", help="the rotational bushings apply force")
     s.add_argument("--no-meshes", action="store_true", help="leave the visual meshes out")
+    s.add_argument("--ligament-rate", action="store_true",
+                   help="ligaments with the rate-dependent law (eq. 1-4, natural logarithm) as "
+                        "ExpressionBasedPointToPointForce elements instead of quasi-static Ligament forces")
     s.add_argument("--osim", type=Path, default=None, help="source .osim (default: the Mortensen 2018 model)")
     s.set_defaults(func=_cmd_export_osim)

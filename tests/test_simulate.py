@@ -1,4 +1,5 @@
-"""Forward simulation: against OpenSim 4.6, energy conservation, vmap = loop, gradients = FD.
+"""Forward simulation: against OpenSim 4.6 (rate-dependent ligaments too), energy conservation, vmap = loop,
+gradients = FD.
 
 OpenSim references: tests/data/twin/<case>.json (the scenario) and .npz (the OpenSim 4.6 twin's
 trajectory at 1 kHz, RungeKuttaMerson at accuracy 1e-9), written by
@@ -23,7 +24,10 @@ from neckjax.simulate import simulate, simulate_batch, stack
 
 TRAJ_TOL = 1e-4  # rad, every coordinate, every output sample over 300 ms
 CASES = {"passive": ["passive_posterior", "passive_lateral"], "rigid": ["rigid_posterior"],
-         "compliant": ["compliant_posterior"]}
+         "compliant": ["compliant_posterior"],
+         # the synthetic cohort's SYN03 relaxed lateral impact (its activation set and load), base geometry, 80
+         # rate-dependent ligaments: OpenSim's ExpressionBasedPointToPointForce with eq. 1-4 (neckjax.twin)
+         "rate_ligaments": ["rigid_lateral_ligaments_rate"]}
 
 
 def load_case(model, name, **opts):
@@ -45,6 +49,8 @@ def test_trajectories_equal_opensim(model, group):
               f"(motion range {np.ptp(ref['q'], axis=0).max():.2f} rad)")
         assert err < TRAJ_TOL
         assert np.ptp(ref["q"], axis=0).max() > 0.1  # the case really moves
+        if "q_quasi_static" in ref:  # and the rate law really matters in it (OpenSim with m_rate = 0)
+            assert np.abs(ref["q"] - ref["q_quasi_static"]).max() > 1e-2
 
 
 def test_energy_is_conserved_for_an_undamped_passive_chain(model):
