@@ -2,7 +2,7 @@
 
     python benchmarks/bench_sweep.py curve [--sizes 1 2 4 ...] [--t-end 0.1]
     python benchmarks/bench_sweep.py precision [--n 8]
-    python benchmarks/bench_sweep.py opensim [--n 40] [--procs 2]
+    python benchmarks/bench_sweep.py opensim [--n 40] [--procs 2] [--twin subject|base] [--ligaments rate|quasi-static]
     python benchmarks/bench_sweep.py commands          # first and cached CLI calls, process start to files
     python benchmarks/bench_sweep.py throughput [--points 69] [--t-end 0.1]   # one sweep of thousands
 
@@ -143,9 +143,9 @@ def precision(a):
     save("precision", res)
 
 
-def _twin_specs(n, t_end):
-    """The study's first n mild impacts as scenario dicts for the OpenSim twin (base model geometry;
-    quasi-static ligaments, which the twin has; rigid tendons)."""
+def _twin_specs(n, t_end, ligament_rate=True):
+    """The study's first n mild impacts as scenario dicts for the OpenSim twin, and each impact's
+    neckjax model (the subject's, scaled geometry and strength) to export for it."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -156,49 +156,86 @@ def _twin_specs(n, t_end):
     from neckjax.cohort_io import default_cohort_dir, read_cohort
 
     model = neckjax.load_model()
-    runs, _, _ = S.build_runs(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
-    runs = [r for r in runs if r.condition in S.MILD_CONDITIONS][:n]
+    runs, models, _ = S.build_runs(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
+    keep = [k for k, r in enumerate(runs) if r.condition in S.MILD_CONDITIONS][:n]
     t = model.topology
     specs = []
-    for k, r in enumerate(runs):
+    for k in keep:
+        r = runs[k]
         specs.append({"name": f"{r.subject}_{r.condition}",
-                      "model": {"muscles": "rigid", "ligaments": True, "ligament_rate": False},
+                      "model": {"muscles": "rigid", "ligaments": True, "ligament_rate": ligament_rate},
                       "activation": {m: float(a) for m, a in zip(t.muscle_names, r.activation)},
                       "locked": [c for c, f in zip(t.coordinate_names, r.free) if f == 0],
                       "load": {"t": [float(x) for x in r.load_t], "force": np.asarray(r.load_force).tolist()},
                       "t_end": t_end, "output_dt": 0.001})
-    return specs
+    return specs, [models[k] for k in keep]
 
 
-def _twin_one(spec):
+def _export_subjects(models, out_dir, ligament_rate):
+    """Each distinct subject model as an exported .osim file (no meshes); the file of each impact."""
+    from neckjax.export_osim import export_osim
+
+    files, seen = [], {}
+    for m in models:
+        if id(m) not in seen:
+            seen[id(m)] = Path(out_dir) / f"subject{len(seen):02d}.osim"
+            export_osim(m, seen[id(m)], meshes=False, ligament_rate=ligament_rate)
+        files.append(str(seen[id(m)]))
+    return files
+
+
+def _twin_one(job):
     from neckjax import twin
 
+    spec, osim_file = job
     t0 = time.perf_counter()
-    twin.simulate_twin(spec, accuracy=1e-6)
+    if osim_file is None:
+        twin.simulate_twin(spec, accuracy=1e-6)
+    else:
+        twin.simulate_twin(spec, osim_path=osim_file, exported=True, accuracy=1e-6)
     return time.perf_counter() - t0
 
 
 def opensim(a):
-    """The study's 40 mild impacts in the OpenSim 4.6 twin: serially, then one process per core."""
-    import multiprocessing as mp
+    """The study's 40 mild impacts in OpenSim 4.6: serially, then one process per core.
 
-    specs = _twin_specs(a.n, a.t_end)
+    By default each impact runs in its subject's exported model (``export-osim --ligament-rate``:
+    the subject's geometry and strength, the 80 ligaments with the rate-dependent law), i.e. the
+    impacts the ``sweep`` command integrates; ``--twin base --ligaments quasi-static`` is the
+    comparison made before 2026-12-16 evening (base geometry, OpenSim ``Ligament``s at m_rate = 0)."""
+    import multiprocessing as mp
+    import tempfile
+
+    rate = a.ligaments == "rate"
+    specs, models = _twin_specs(a.n, a.t_end, ligament_rate=rate)
+    tmp = tempfile.mkdtemp(prefix="neckjax-bench-osim-")
+    files = _export_subjects(models, tmp, rate) if a.twin == "subject" else [None] * len(specs)
+    jobs = list(zip(specs, files))
+    geometry = ("each subject's exported model (scaled geometry and strength)" if a.twin == "subject"
+                else "the base twin (base geometry, no subject scaling)")
+    law = ("rate-dependent ligaments (ExpressionBasedPointToPointForce, eq. 1-4)" if rate
+           else "quasi-static ligaments (Ligament, m_rate = 0)")
+    what = f"OpenSim 4.6, {geometry}, {law}, rigid tendons, the study's mild impacts"
     res = {"machine": machine(), "load_before": load(), "impacts": len(specs), "t_end_s": a.t_end,
-           "accuracy": 1e-6, "integrator": "RungeKuttaMerson",
-           "what": "OpenSim twin (base geometry, quasi-static ligaments, rigid tendons) of the study's mild impacts"}
+           "accuracy": 1e-6, "integrator": "RungeKuttaMerson", "twin": a.twin, "ligaments": a.ligaments,
+           "what": what}
     t0 = time.perf_counter()
-    walls = [_twin_one(s) for s in specs]
+    walls = []
+    for k, job in enumerate(jobs):
+        walls.append(_twin_one(job))
+        print(f"  {k + 1}/{len(jobs)} {job[0]['name']}: {walls[-1]:.1f} s", flush=True)
     res["serial_s"] = time.perf_counter() - t0
     res["serial_per_impact_s"] = [float(w) for w in walls]
+    res["names"] = [s["name"] for s in specs]
     print(f"serial: {res['serial_s']:.1f} s", flush=True)
     res["load_between"] = load()
     t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(a.procs) as pool:
-        pool.map(_twin_one, specs, chunksize=1)
+        pool.map(_twin_one, jobs, chunksize=1)
     res["parallel_s"] = time.perf_counter() - t0
     res["parallel_processes"] = a.procs
     print(f"{a.procs} processes: {res['parallel_s']:.1f} s", flush=True)
-    save("opensim", res)
+    save("opensim" if (a.twin, a.ligaments) == ("subject", "rate") else f"opensim_{a.twin}_{a.ligaments}", res)
 
 
 def _timed(cmd, env):
@@ -347,6 +384,9 @@ def main(argv=None):
     s.add_argument("--n", type=int, default=40)
     s.add_argument("--procs", type=int, default=os.cpu_count())
     s.add_argument("--t-end", type=float, default=0.33)
+    s.add_argument("--twin", choices=("subject", "base"), default="subject",
+                   help="each subject's exported model (default) or the base twin")
+    s.add_argument("--ligaments", choices=("rate", "quasi-static"), default="rate")
     s.set_defaults(func=opensim)
     s = sub.add_parser("commands")
     s.set_defaults(func=commands)
