@@ -158,6 +158,52 @@ def test_export_cli_help_needs_no_opensim():
     assert e.value.code == 0
 
 
+def test_rate_ligament_expression_is_the_law(model):
+    """The expression of ``--ligament-rate`` (and of the twin's rate-dependent ligaments), read as
+    Lepton reads it (``max``, ``log``, arithmetic: the same in Python), equals
+    ``forces.ligament.ligament_force`` for all 80 elements over strains through both kinks and
+    speeds through the 10 mm/s threshold, with m_rate tripled so that the rate term is large."""
+    import math
+
+    from neckjax.export_osim import rate_ligament_expression
+    from neckjax.forces.ligament import QUASI_STATIC_RATE, ligament_force
+
+    L = model.ligaments
+    arr = {k: np.asarray(getattr(L, k), float) for k in ("rest_length", "area", "toe_strain", "E_toe", "E_lin",
+                                                          "m_rate")}
+    arr["m_rate"] = 3.0 * arr["m_rate"]
+    strain = np.concatenate([np.linspace(-0.05, 0.6, 27), [0.0, 1e-9]])
+    speed = np.concatenate([np.linspace(-0.2, 2.0, 23), QUASI_STATIC_RATE * np.array([1.0, 1.0 + 1e-9, 0.999, 1.5])])
+    worst = 0.0
+    for base in (math.e, 10.0):
+        for k in range(len(arr["rest_length"])):
+            law = {n: float(v[k]) for n, v in arr.items()}
+            expr = rate_ligament_expression(**law, log_base=base)
+            assert set(expr) <= set("0123456789.e+-*/()dotmaxlg,") and "**" not in expr, expr
+            d = law["rest_length"] * (1.0 + strain[:, None])
+            want = np.asarray(ligament_force(d, speed[None, :], law["rest_length"], law["area"], law["toe_strain"],
+                                             law["E_toe"], law["E_lin"], law["m_rate"], log_base=base))
+            got = np.vectorize(lambda dd, v: eval(expr, {"__builtins__": {}},  # noqa: S307 - our own expression
+                                                  {"max": max, "log": math.log, "d": dd, "ddot": v}))(d, speed[None, :])
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+            worst = max(worst, float(np.abs(got - want).max()))
+    assert want.max() > 100.0  # forces of hundreds of N were compared
+    print(f"max |F_expression - F_neckjax| = {worst:.1e} N")
+
+
+@pytest.mark.opensim
+@needs_opensim
+def test_export_with_rate_ligaments(tmp_path):
+    """``--ligament-rate``: 80 ExpressionBasedPointToPointForce ligaments, no Ligament, the note says so."""
+    from neckjax.export_osim import RATE_LAW_NOTE
+
+    out = tmp_path / "rate.osim"
+    r = _run("-m", "neckjax", "export-osim", "--out", str(out), "--no-meshes", "--ligament-rate")
+    text = out.read_text()
+    assert RATE_LAW_NOTE.format(base="e") in text and "rate-dependent" in r.stdout
+    assert text.count("<ExpressionBasedPointToPointForce ") == 80 and "<Ligament " not in text
+
+
 @pytest.mark.opensim
 @needs_opensim
 def test_exported_subject_model_equals_neckjax(tmp_path, model):
