@@ -257,7 +257,7 @@ def add_ligaments(model, ligaments_csv=PARAMS_DIR / "ligaments.csv", rate: bool 
     m_rate = 0. ``rate`` true: the paper's rate-dependent law (eq. 1-4, the table's m_rate) as
     ``ExpressionBasedPointToPointForce``s (OpenSim's ``Ligament`` has no rate dependence).
     """
-    from .export_osim import rate_ligament_force
+    from .export_osim import ligament_curve, rate_ligament_force
 
     osim = _osim()
     lig = read_table(ligaments_csv, "ligaments")
@@ -271,16 +271,11 @@ def add_ligaments(model, ligaments_csv=PARAMS_DIR / "ligaments.csv", rate: bool 
                                                toe_strain=et, E_toe=Et, E_lin=El, m_rate=r.m_rate,
                                                log_base=log_base))
             continue
-        f = osim.PiecewiseLinearFunction()
-        f.addPoint(0.0, 0.0)
-        f.addPoint(1.0, 0.0)
-        f.addPoint(1.0 + et, Et * et / El)
-        f.addPoint(10.0, Et * et / El + (10.0 - 1.0 - et))
         L = osim.Ligament()
         L.setName(r.ligament)
         L.set_resting_length(l0)
         L.set_pcsa_force(A * El)
-        L.set_force_length_curve(f)
+        L.set_force_length_curve(ligament_curve(osim, et, Et, El))
         path = L.updGeometryPath()
         path.appendNewPathPoint(f"{r.ligament}_1", model.getBodySet().get(r.body1), osim.Vec3(*p1))
         path.appendNewPathPoint(f"{r.ligament}_2", model.getBodySet().get(r.body2), osim.Vec3(*p2))
