@@ -116,6 +116,8 @@ def apply_scenario(model, spec: dict, coordinate_names, com_skull=None, exported
         if have not in kinds:
             raise ValueError(f"the exported model has no {have} forces: export it with"
                              f"{'' if rate else 'out'} --ligament-rate for model.ligament_rate {rate}")
+        if rate and opts.get("log_base", "e") != "e":
+            raise ValueError("export-osim --ligament-rate writes the natural logarithm: model.log_base must be \"e\"")
     mode = opts.get("muscles", "rigid")
     fs = m_forces = model.getForceSet()  # noqa: F841
     for i in range(fs.getSize()):
