@@ -7,9 +7,10 @@ half-sine push on the skull mass centre (posterior or lateral, 30-80 N, 20-100 m
 Reports per batch size: compile time (lower + compile), run time of the compiled call, solver
 steps, and accuracy against a tight-tolerance run (rtol 1e-10) of the first runs. Then the first
 ``--opensim`` impacts run in the OpenSim 4.6 twin one after another, against the same batch in
-neckjax, in this process on this machine: OpenSim has no rate-dependent ligament, so this
-comparison uses quasi-static ligaments (neckjax ``ligament_rate=False``, OpenSim ``Ligament``
-with the same force-length law) in both, and also reports how far the two trajectories differ.
+neckjax, in this process on this machine, with quasi-static ligaments (neckjax
+``ligament_rate=False``, OpenSim ``Ligament`` with the same force-length law) in both, and it also
+reports how far the two trajectories differ. (The rate-dependent law runs in OpenSim as
+``ExpressionBasedPointToPointForce`` elements: ``bench_sweep.py opensim`` compares those.)
 Results go to ``benchmarks/results/bench_batch.json``.
 """
 
