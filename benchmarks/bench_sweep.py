@@ -204,6 +204,7 @@ def opensim(a):
     impacts the ``sweep`` command integrates; ``--twin base --ligaments quasi-static`` is the
     comparison made before 2026-12-16 evening (base geometry, OpenSim ``Ligament``s at m_rate = 0)."""
     import multiprocessing as mp
+    import shutil
     import tempfile
 
     rate = a.ligaments == "rate"
@@ -235,6 +236,7 @@ def opensim(a):
     res["parallel_s"] = time.perf_counter() - t0
     res["parallel_processes"] = a.procs
     print(f"{a.procs} processes: {res['parallel_s']:.1f} s", flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
     save("opensim" if (a.twin, a.ligaments) == ("subject", "rate") else f"opensim_{a.twin}_{a.ligaments}", res)
 
 

@@ -87,17 +87,29 @@ def rate_ligament_expression(rest_length: float, area: float, toe_strain: float,
     return f"{f_l}*{f_v}"
 
 
-def rate_ligament_force(osim, name, body1, p1, body2, p2, **law):
-    """One ligament element as an OpenSim ``ExpressionBasedPointToPointForce`` with the
-    rate-dependent law (``law``: the keywords of :func:`rate_ligament_expression`)."""
-    f = osim.ExpressionBasedPointToPointForce()
-    f.setName(name)
-    f.setBody1Name(body1)
-    f.setBody2Name(body2)
-    f.setPoint1(osim.Vec3(*map(float, p1)))
-    f.setPoint2(osim.Vec3(*map(float, p2)))
-    f.setExpression(rate_ligament_expression(**law))
-    return f
+def ligament_element(osim, bodies, name, body1, p1, body2, p2, rest_length, area, toe_strain, E_toe, E_lin,
+                     m_rate=0.0, rate: bool = False, log_base: float = math.e):
+    """One ligament element between ``p1`` on ``body1`` and ``p2`` on ``body2`` (SI): an OpenSim
+    ``Ligament`` with the quasi-static law (eq. 2-3, :func:`ligament_curve`), or (``rate``) an
+    ``ExpressionBasedPointToPointForce`` with eq. 1-4 (:func:`rate_ligament_expression`)."""
+    if rate:
+        f = osim.ExpressionBasedPointToPointForce()
+        f.setName(name)
+        f.setBody1Name(body1)
+        f.setBody2Name(body2)
+        f.setPoint1(osim.Vec3(*map(float, p1)))
+        f.setPoint2(osim.Vec3(*map(float, p2)))
+        f.setExpression(rate_ligament_expression(rest_length, area, toe_strain, E_toe, E_lin, m_rate, log_base))
+        return f
+    lig = osim.Ligament()
+    lig.setName(name)
+    lig.set_resting_length(float(rest_length))
+    lig.set_pcsa_force(float(area * E_lin))
+    lig.set_force_length_curve(ligament_curve(osim, float(toe_strain), float(E_toe), float(E_lin)))
+    path = lig.updGeometryPath()
+    path.appendNewPathPoint(f"{name}_1", bodies.get(body1), osim.Vec3(*map(float, p1)))
+    path.appendNewPathPoint(f"{name}_2", bodies.get(body2), osim.Vec3(*map(float, p2)))
+    return lig
 
 
 def add_model_ligaments(osim, omodel, model, rate: bool = False, log_base: float = math.e) -> int:
@@ -109,22 +121,9 @@ def add_model_ligaments(osim, omodel, model, rate: bool = False, log_base: float
     bodies = omodel.getBodySet()
     for k, name in enumerate(t.ligament_names):
         b1, b2 = (t.body_names[i] for i in t.ligament_bodies[k])
-        if rate:
-            omodel.addForce(rate_ligament_force(
-                osim, name, b1, arr["p1"][k], b2, arr["p2"][k], rest_length=arr["rest_length"][k],
-                area=arr["area"][k], toe_strain=arr["toe_strain"][k], E_toe=arr["E_toe"][k],
-                E_lin=arr["E_lin"][k], m_rate=arr["m_rate"][k], log_base=log_base))
-            continue
-        lig = osim.Ligament()
-        lig.setName(name)
-        lig.set_resting_length(float(arr["rest_length"][k]))
-        lig.set_pcsa_force(float(arr["area"][k] * arr["E_lin"][k]))
-        lig.set_force_length_curve(ligament_curve(osim, float(arr["toe_strain"][k]), float(arr["E_toe"][k]),
-                                                  float(arr["E_lin"][k])))
-        path = lig.updGeometryPath()
-        path.appendNewPathPoint(f"{name}_1", bodies.get(b1), osim.Vec3(*map(float, arr["p1"][k])))
-        path.appendNewPathPoint(f"{name}_2", bodies.get(b2), osim.Vec3(*map(float, arr["p2"][k])))
-        omodel.addForce(lig)
+        omodel.addForce(ligament_element(
+            osim, bodies, name, b1, arr["p1"][k], b2, arr["p2"][k], arr["rest_length"][k], arr["area"][k],
+            arr["toe_strain"][k], arr["E_toe"][k], arr["E_lin"][k], arr["m_rate"][k], rate=rate, log_base=log_base))
     return len(t.ligament_names)
 
 

@@ -259,29 +259,15 @@ def add_ligaments(model, ligaments_csv=PARAMS_DIR / "ligaments.csv", rate: bool 
     m_rate = 0. ``rate`` true: the paper's rate-dependent law (eq. 1-4, the table's m_rate) as
     ``ExpressionBasedPointToPointForce``s (OpenSim's ``Ligament`` has no rate dependence).
     """
-    from .export_osim import ligament_curve, rate_ligament_force
+    from .export_osim import ligament_element
 
     osim = _osim()
     lig = read_table(ligaments_csv, "ligaments")
     for r in lig.itertuples():
-        l0 = r.rest_length_mm * 1e-3
-        A = r.area_mm2 * 1e-6
-        Et, El, et = r.E_toe_MPa * 1e6, r.E_lin_MPa * 1e6, r.toe_strain
-        p1, p2 = (r.x1_m, r.y1_m, r.z1_m), (r.x2_m, r.y2_m, r.z2_m)
-        if rate:
-            model.addForce(rate_ligament_force(osim, r.ligament, r.body1, p1, r.body2, p2, rest_length=l0, area=A,
-                                               toe_strain=et, E_toe=Et, E_lin=El, m_rate=r.m_rate,
-                                               log_base=log_base))
-            continue
-        L = osim.Ligament()
-        L.setName(r.ligament)
-        L.set_resting_length(l0)
-        L.set_pcsa_force(A * El)
-        L.set_force_length_curve(ligament_curve(osim, et, Et, El))
-        path = L.updGeometryPath()
-        path.appendNewPathPoint(f"{r.ligament}_1", model.getBodySet().get(r.body1), osim.Vec3(*p1))
-        path.appendNewPathPoint(f"{r.ligament}_2", model.getBodySet().get(r.body2), osim.Vec3(*p2))
-        model.addForce(L)
+        model.addForce(ligament_element(
+            osim, model.getBodySet(), r.ligament, r.body1, (r.x1_m, r.y1_m, r.z1_m), r.body2, (r.x2_m, r.y2_m, r.z2_m),
+            r.rest_length_mm * 1e-3, r.area_mm2 * 1e-6, r.toe_strain, r.E_toe_MPa * 1e6, r.E_lin_MPa * 1e6,
+            r.m_rate, rate=rate, log_base=log_base))
     return lig
 
 
