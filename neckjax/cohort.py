@@ -41,7 +41,7 @@ MIN_ACTIVATION = 0.01  # the .osim's minimum activation
 def neck_length(model: Model) -> float:
     """Distance (m) from the T1-C7 joint centre to the atlanto-occipital (C1-skull) joint centre."""
     t = model.topology
-    R, p = K.forward_kinematics(model, jnp.zeros(t.n_dof, dtype=model.joints.axis.dtype))
+    R, p = eqx.filter_jit(K.forward_kinematics)(model, jnp.zeros(t.n_dof, dtype=model.joints.axis.dtype))
     J = model.joints
 
     def centre(joint):

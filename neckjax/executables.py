@@ -19,6 +19,12 @@ so too when the process has already run programs read back from JAX's cache (see
 balance terms of :mod:`neckjax.cohort`, which are therefore not kept here; the sweep's kernel
 has run whole). So a stored program that fails on its first call with ``NOT_FOUND`` is compiled
 afresh, stored again, and the call repeated: such an entry costs a compilation, never a result.
+
+Loading a stored program takes a second or two (XLA links its code) and releases the GIL, so a
+command can start it before it knows the program's key: :class:`Prefetch` reads which program a
+``hint`` (e.g. a sweep spec's hash) led to last time and loads it in a background thread while
+the command builds its inputs; :func:`compile_cached` takes that program only if its full key
+names the same file, and otherwise loads or compiles as without it.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pickle
+import threading
 from functools import lru_cache
 from pathlib import Path
 
@@ -83,6 +90,7 @@ class CachedProgram:
 
     def __init__(self, compiled, treedef, loaded: bool, recompile=None):
         self.compiled, self._treedef, self.loaded = compiled, treedef, loaded
+        self.prefetched = False  # loaded by a Prefetch
         self._recompile = recompile  # loaded programs: compile afresh if the stored one cannot run
 
     def __call__(self, *args):
@@ -108,12 +116,75 @@ class CachedProgram:
         return self.compiled.memory_analysis()
 
 
-def compile_cached(fn, args: tuple, key: str, devices, directory: Path | None = None) -> CachedProgram:
+def _load(path: Path, devices):
+    """The stored program at ``path`` loaded onto ``devices``, or None if it cannot be read."""
+    try:
+        from jax.experimental.serialize_executable import deserialize_and_load
+
+        payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+        return deserialize_and_load(payload, in_tree, out_tree, execution_devices=list(devices))
+    except Exception:  # noqa: BLE001  (unreadable or stale entry: the caller compiles again)
+        return None
+
+
+def _hint_file(d: Path, hint: str) -> Path:
+    return d / "hints" / f"{hashlib.sha256((hint + source_fingerprint()).encode()).hexdigest()}.txt"
+
+
+class Prefetch:
+    """The program that ``hint`` led to last time, loading in a background thread (see the module
+    docstring); a no-op without a stored program, a compilation cache, or with several processes."""
+
+    def __init__(self, hint: str, devices, directory: Path | None = None):
+        import jax
+
+        self.hint, self.path, self._program = hint, None, None
+        self._dir = (directory or executable_dir()) if jax.process_count() == 1 else None
+        self._thread = None
+        if self._dir is None:
+            return
+        try:
+            name = _hint_file(self._dir, hint).read_text().strip()
+        except OSError:
+            return
+        self.path = self._dir / name
+        self._thread = threading.Thread(target=self._run, args=(list(devices),), daemon=True)
+        self._thread.start()
+
+    def _run(self, devices):
+        self._program = _load(self.path, devices)
+
+    def take(self, path: Path | None):
+        """The loaded program if it is the one at ``path`` (waits for the load), else None."""
+        if self._thread is None or path is None or path != self.path:
+            return None
+        self._thread.join()
+        program, self._program = self._program, None
+        return program
+
+    def remember(self, path: Path | None) -> None:
+        """Record that ``hint`` leads to the program at ``path`` (atomically; nothing without one)."""
+        if self._dir is None or path is None or path == self.path:
+            return
+        try:
+            f = _hint_file(self._dir, self.hint)
+            f.parent.mkdir(parents=True, exist_ok=True)
+            tmp = f.with_suffix(f".tmp{os.getpid()}")
+            tmp.write_text(path.name + "\n")
+            os.replace(tmp, f)
+        except OSError:
+            pass
+
+
+def compile_cached(fn, args: tuple, key: str, devices, directory: Path | None = None,
+                   prefetch: Prefetch | None = None) -> CachedProgram:
     """Compile the jitted ``fn`` for ``args`` (a tuple of pytrees), or load it from disk.
 
     ``key`` names everything the arguments do not show that shapes the program (static options,
     closed-over constants). ``devices``: the devices the program runs on. ``directory``: where
-    programs are kept (default :func:`executable_dir`).
+    programs are kept (default :func:`executable_dir`). ``prefetch``: a :class:`Prefetch` started
+    earlier; its program is used when it is the one this key names, and the key is remembered for
+    its hint.
     """
     import jax
 
@@ -121,16 +192,18 @@ def compile_cached(fn, args: tuple, key: str, devices, directory: Path | None = 
     flat = jax.jit(lambda *xs: fn(*jax.tree.unflatten(treedef, xs)))
     d = (directory or executable_dir()) if jax.process_count() == 1 else None  # multi-process: not stored
     path = d / f"{program_key(key, args, devices)}.bin" if d is not None else None
-    if path is not None and path.is_file():
-        try:
-            from jax.experimental.serialize_executable import deserialize_and_load
-
-            payload, in_tree, out_tree = pickle.loads(path.read_bytes())
-            return CachedProgram(deserialize_and_load(payload, in_tree, out_tree, execution_devices=list(devices)),
-                                 treedef, loaded=True, recompile=lambda: _compile_and_store(flat, leaves, path))
-        except Exception:  # noqa: BLE001  (unreadable or stale entry: compile again and replace it)
-            pass
-    return CachedProgram(_compile_and_store(flat, leaves, path), treedef, loaded=False)
+    loaded = prefetch.take(path) if prefetch is not None else None
+    prefetched = loaded is not None
+    if loaded is None and path is not None and path.is_file():
+        loaded = _load(path, devices)
+    if loaded is not None:
+        program = CachedProgram(loaded, treedef, loaded=True, recompile=lambda: _compile_and_store(flat, leaves, path))
+        program.prefetched = prefetched
+    else:
+        program = CachedProgram(_compile_and_store(flat, leaves, path), treedef, loaded=False)
+    if prefetch is not None and path is not None and path.is_file():
+        prefetch.remember(path)
+    return program
 
 
 def _compile_and_store(flat, leaves, path: Path | None):

@@ -435,8 +435,9 @@ def memory_budget_bytes() -> tuple[int, str]:
 _COMPILED: dict = {}  # compiled kernels of this process, by everything that shapes them
 
 
-def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: int):
-    """Lower and compile the kernel for a chunk size; returns (compiled, bytes per impact or None)."""
+def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: int, prefetch=None):
+    """Lower and compile the kernel for a chunk size (or take the program ``prefetch`` loaded,
+    :class:`neckjax.executables.Prefetch`); returns (compiled, bytes per impact or None)."""
     import jax
 
     idx = [i % plan.n_impacts for i in range(chunk)]
@@ -451,7 +452,7 @@ def compile_chunk(plan: Plan, chunk: int, dtype, mesh, impulses: bool, lanes: in
         disk_key = f"sweep queue kernel|{plan.options!r}|{impulses}|{ts.tobytes().hex()}|{ts.dtype.str}|{lanes}"
         counts = np.full(mesh.devices.size, chunk // mesh.devices.size, dtype=np.int32)
         _COMPILED[key] = compile_cached(kernel, (_to_global(m, mesh), _to_global(s, mesh), _to_global(counts, mesh)),
-                                        disk_key, list(mesh.devices.flat))
+                                        disk_key, list(mesh.devices.flat), prefetch=prefetch)
     compiled = _COMPILED[key]
     per = None
     try:
@@ -667,12 +668,16 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("float64 sweeps need jax_enable_x64 (the command line enables it)")
     impulses = bool(spec.get("impulses", True))
-    plan = make_plan(base, spec, log=log if writer else (lambda *a: None))
-    impulses = impulses and plan.meta.get("source") == "cohort"  # scenarios have no impact plane
-    n = plan.n_impacts
     mesh = device_mesh(devices)
     n_dev = mesh.devices.size
     h = spec_hash(spec)
+    from .executables import Prefetch
+
+    # the program this spec ran last time loads in the background while the plan is built
+    prefetch = Prefetch(f"sweep|{h}|{[d.id for d in mesh.devices.flat]}", list(mesh.devices.flat))
+    plan = make_plan(base, spec, log=log if writer else (lambda *a: None))
+    impulses = impulses and plan.meta.get("source") == "cohort"  # scenarios have no impact plane
+    n = plan.n_impacts
     meta_path = out / "sweep.json"
     lanes = spec.get("lanes", "auto")
     if lanes == "auto":
@@ -701,7 +706,7 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
     if chunk % n_dev:
         raise ValueError(f"chunk ({chunk}) must be a multiple of the number of devices ({n_dev})")
     t0 = time.perf_counter()
-    compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes)
+    compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes, prefetch)
     budget, budget_src = memory_budget_bytes()
     while (not resumed and auto and per_impact is not None and per_impact * (chunk // n_dev) > budget
            and chunk > n_dev):
@@ -725,7 +730,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         log(f"sweep: {n} impacts in {n_chunks} chunk(s) of {chunk} over {n_dev} device(s), a queue of "
             f"{chunk // n_dev} on {lanes} lanes each "
             f"({jax.process_count()} process(es)), {np.dtype(dtype)}; "
-            f"{'program loaded' if getattr(compiled, 'loaded', False) else 'compiled'} in {t_compile:.1f} s{mem}; "
+            f"{'program loaded' if getattr(compiled, 'loaded', False) else 'compiled'} in {t_compile:.1f} s"
+            f"{' (after loading in the background)' if getattr(compiled, 'prefetched', False) else ''}{mem}; "
             f"{int(done.sum())} chunk(s) already done")
     timing = []
     computed = 0

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neckjax.executables import compile_cached
+from neckjax.executables import Prefetch, compile_cached
 
 
 class Params(eqx.Module):
@@ -46,6 +46,26 @@ def test_stored_program_is_loaded_and_gives_the_same_result(tmp_path):
     assert compile_cached(program, args, "k", jax.devices()[:1], directory=tmp_path).loaded
 
 
+def test_prefetch_loads_the_program_its_hint_led_to(tmp_path):
+    args = (Params(jnp.arange(3.0), "ab"), jnp.linspace(-1.0, 1.0, 3))
+    dev = jax.devices()[:1]
+    assert Prefetch("h", dev, directory=tmp_path).path is None  # nothing remembered yet
+    first = compile_cached(program, args, "k", dev, directory=tmp_path, prefetch=Prefetch("h", dev, tmp_path))
+    assert not first.loaded
+    pre = Prefetch("h", dev, directory=tmp_path)
+    assert pre.path == next(tmp_path.glob("*.bin"))
+    again = compile_cached(program, args, "k", dev, directory=tmp_path, prefetch=pre)
+    assert again.loaded and again.prefetched
+    assert np.array_equal(again(*args)["y"], program(*args)["y"])
+    # the hint's program is not this key's: not used, and the hint now names the new program
+    other = (Params(jnp.arange(3.0), "abc"), args[1])
+    pre = Prefetch("h", dev, directory=tmp_path)
+    third = compile_cached(program, other, "k", dev, directory=tmp_path, prefetch=pre)
+    assert not third.loaded and not third.prefetched
+    assert Prefetch("h", dev, directory=tmp_path).path != pre.path
+    assert float(third(*other)["y"][0]) == 3.0
+
+
 SPEC = {"scenarios": [{"name": "posterior", "model": {"muscles": "none", "ligaments": True},
                        "load": {"t": [0.0, 0.005, 0.012, 0.02], "force": [[0, 0, 0], [-60, 0, 0], [-60, 0, 0], [0, 0, 0]]},
                        "t_end": 0.02, "output_dt": 0.002}],
@@ -65,6 +85,7 @@ def test_repeated_sweep_command_loads_its_program(tmp_path):
                            env=env, cwd=repo, capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stderr[-3000:]
         assert ("loaded" in r.stderr) == (out == "b"), r.stderr
+        assert ("in the background" in r.stderr) == (out == "b"), r.stderr  # Prefetch: the spec's program
     assert len(list((tmp_path / "cache" / "executables").glob("*.bin"))) == 1
     assert (tmp_path / "a" / "results.csv").read_bytes() == (tmp_path / "b" / "results.csv").read_bytes()
 
