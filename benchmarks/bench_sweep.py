@@ -258,11 +258,16 @@ def commands(a):
     res = {"load_before": load(), "python": sys.executable, "runs": []}
     spec40 = {"cohort": "default", "conditions": ["extension_relaxed", "extension_cocontracted", "lateral_relaxed",
                                                   "lateral_cocontracted"]}
+    if a.sweep_solver:
+        spec40["solver"] = json.loads(a.sweep_solver)
+    res["sweep_spec"] = spec40
     (tmp / "spec40.json").write_text(json.dumps(spec40))
     jobs = {"study (60 runs: 40 mild + 20 football, analysis, figures)":
             [sys.executable, "-m", "neckjax", "study", "--out", str(tmp / "study"), "--quiet"],
             "sweep of the study's 40 mild impacts (330 ms, peaks and impulse shares)":
             [sys.executable, "-m", "neckjax", "sweep", str(tmp / "spec40.json"), "--out", str(tmp / "sweep40")]}
+    if a.no_study:
+        del jobs["study (60 runs: 40 mild + 20 football, analysis, figures)"]
     for name, cmd in jobs.items():
         cache = tmp / f"cache-{len(res['runs'])}"
         env = dict(os.environ, NECKJAX_COMPILATION_CACHE=str(cache))
@@ -278,7 +283,7 @@ def commands(a):
         res["runs"].append(row)
         print(json.dumps(row), flush=True)
     shutil.rmtree(tmp, ignore_errors=True)
-    save("commands", res)
+    save(a.name, res)
 
 
 def throughput(a):
@@ -391,6 +396,9 @@ def main(argv=None):
     s.add_argument("--ligaments", choices=("rate", "quasi-static"), default="rate")
     s.set_defaults(func=opensim)
     s = sub.add_parser("commands")
+    s.add_argument("--sweep-solver", default=None, help='the sweep spec\'s "solver" object (JSON), e.g. a PI controller')
+    s.add_argument("--no-study", action="store_true", help="the sweep only")
+    s.add_argument("--name", default="commands", help="results file name (results/bench_sweep_<name>.json)")
     s.set_defaults(func=commands)
     s = sub.add_parser("throughput")
     s.add_argument("--points", type=int, default=69, help="scale points (x 60 impacts each; 69 -> 4140)")

@@ -56,9 +56,8 @@ class Options:
         load_body: index of the body the external load acts on.
         free_torso: the torso is a free body (6 DOF) instead of fixed to ground.
         rtol, atol: step-size controller tolerances; max_steps: the solver's step budget.
-        pcoeff, icoeff: the PID step-size controller's coefficients (diffrax's): a PI controller,
-            0.4 and 0.3 (since 2026-12-16; it rejects fewer steps of this stability-limited solve
-            than diffrax's integral controller, 0 and 1; README "Solver").
+        pcoeff, icoeff: the PID step-size controller's coefficients (diffrax's; the default 0, 1
+            is its integral controller).
         solver: "tsit5" (default), "bosh3", "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
         dt0: first step (s). Explicit rather than diffrax's estimate, whose trial evaluation put
             NaNs into reverse-mode gradients; 1e-5 s is below this model's stability limit.
@@ -81,8 +80,8 @@ class Options:
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 30_000
-    pcoeff: float = 0.4
-    icoeff: float = 0.3
+    pcoeff: float = 0.0
+    icoeff: float = 1.0
     solver: str = "tsit5"
     dt0: float = 1e-5
     adjoint: str = "replay"
