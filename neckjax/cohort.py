@@ -147,10 +147,31 @@ def _balance_terms(model: Model, ligaments: bool, log_base: float):
     return act.T, b
 
 
+_BALANCE_PROGRAMS: dict = {}
+
+
 def balance_terms(model: Model, ligaments: bool = True, log_base: float = np.e):
     """(A, b) of the static balance A a + b = 0 at the neutral posture (numpy): the generalized
-    forces of each muscle's full activation, and those of passive muscle, ligaments and gravity."""
-    return tuple(np.asarray(x) for x in _balance_terms(model, bool(ligaments), float(log_base)))
+    forces of each muscle's full activation, and those of passive muscle, ligaments and gravity.
+
+    With a compilation cache (the commands set one) the compiled program is kept on disk
+    (:func:`neckjax.executables.compile_cached`): a repeated command loads it instead of tracing
+    it again (1.4 s of a cached sweep's start-up, 2026-12-16; the terms are bit for bit the same).
+    """
+    import jax
+
+    from .executables import compile_cached, executable_dir
+
+    ligaments, log_base = bool(ligaments), float(log_base)
+    if executable_dir() is None:
+        return tuple(np.asarray(x) for x in _balance_terms(model, ligaments, log_base))
+    arrays, static = eqx.partition(model, eqx.is_array)
+    key = (ligaments, log_base, jax.tree.structure(arrays), tuple((x.shape, x.dtype) for x in jax.tree.leaves(arrays)))
+    if key not in _BALANCE_PROGRAMS:
+        _BALANCE_PROGRAMS[key] = compile_cached(
+            lambda a: _balance_terms(eqx.combine(a, static), ligaments, log_base), (arrays,),
+            f"balance terms|{ligaments}|{log_base!r}|{jax.tree.leaves(static)!r}", jax.devices()[:1])
+    return tuple(np.asarray(x) for x in _BALANCE_PROGRAMS[key](arrays))
 
 
 def estimate_activations(model: Model, state: str, ligaments: bool = True, log_base: float = np.e,

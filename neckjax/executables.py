@@ -13,11 +13,15 @@ cannot be read is compiled again; nothing is stored when the compilation cache i
 
 A program to be stored is compiled with JAX's persistent cache switched off: an executable that
 JAX read back from that cache serializes without all of its functions (it loads, then fails when
-run with ``NOT_FOUND: Function ... not found``), which is what a new key over an unchanged program
-(e.g. after an edit elsewhere in neckjax) would otherwise store. A fresh compilation can serialize
-so too when the process has already run programs read back from JAX's cache (seen with the
-balance terms of :mod:`neckjax.cohort`, which are therefore not kept here; the sweep's kernel
-has run whole). So a stored program that fails on its first call with ``NOT_FOUND`` is compiled
+run with ``NOT_FOUND: Function ... not found``, or runs at half speed: the sweep's kernel did,
+2026-12-16), which is what a new key over an unchanged program (e.g. after an edit elsewhere in
+neckjax) would otherwise store. JAX decides once per process whether its cache is in use, so the
+switch resets that decision (``compilation_cache.reset_cache``) before and after; without the
+reset, a process that had compiled anything before (every command does) still read the program
+from the cache. (That is the likelier cause of what was once read as "a fresh compilation
+serializes incomplete in a process that has run programs from JAX's cache", seen with the balance
+terms of :mod:`neckjax.cohort`; with the reset they are kept too.) A stored program that still
+fails on its first call with ``NOT_FOUND`` is compiled
 afresh, stored again, and the call repeated: such an entry costs a compilation, never a result.
 
 Loading a stored program takes a second or two (XLA links its code) and releases the GIL, so a
@@ -213,12 +217,17 @@ def _compile_and_store(flat, leaves, path: Path | None):
 
     if path is None:
         return flat.lower(*leaves).compile()
+    from jax.experimental.compilation_cache import compilation_cache
+
+    # JAX decides once per process whether its cache is used: the switch needs that decision reset
     was = jax.config.jax_enable_compilation_cache
     jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
     try:
         compiled = flat.lower(*leaves).compile()
     finally:
         jax.config.update("jax_enable_compilation_cache", was)
+        compilation_cache.reset_cache()
     try:
         from jax.experimental.serialize_executable import serialize
 

@@ -120,7 +120,13 @@ elif mode == "broken":  # what storing an executable read back from JAX's cache 
     exe.mkdir(exist_ok=True)
     (exe / f"{program_key('k', args, jax.devices()[:1])}.bin").write_bytes(pickle.dumps((payload, i, o)))
 else:
+    hits = []
+    if mode == "use-after-other":  # JAX has looked at its persistent cache already in this process
+        jax.jit(lambda x: x * 2.0 + 1.0)(args[0]).block_until_ready()
+        jax.monitoring.register_event_listener(lambda name, **kw: hits.append(name) if name in (
+            "/jax/compilation_cache/compile_requests_use_cache", "/jax/compilation_cache/cache_hits") else None)
     p = compile_cached(program, args, "k", jax.devices()[:1])
+    assert not hits, f"the program to be stored went through JAX's cache: {hits}"
     y = np.asarray(p(*args)["y"])
     assert np.allclose(y, ref, rtol=1e-6), (y, ref)
     print("loaded" if p.loaded else "compiled")
@@ -143,6 +149,15 @@ def test_program_in_jax_cache_is_stored_whole(tmp_path):
     an executable read back from JAX's cache serializes without all its functions."""
     _step(tmp_path, "jax-cache")
     assert _step(tmp_path, "use") == "compiled"
+    assert _step(tmp_path, "use") == "loaded"
+
+
+def test_program_in_jax_cache_is_stored_whole_after_other_compilations(tmp_path):
+    """The same when the process has compiled other programs first (as a command does before its
+    kernel): JAX decides once per process whether its cache is in use, so switching it off for the
+    compilation to be stored must reset that decision, or the stored program comes from the cache."""
+    _step(tmp_path, "jax-cache")
+    assert _step(tmp_path, "use-after-other") == "compiled"
     assert _step(tmp_path, "use") == "loaded"
 
 
