@@ -38,10 +38,13 @@ SCM_ACTIVATION = {"relaxed": 0.2, "cocontracted": 0.8}
 MIN_ACTIVATION = 0.01  # the .osim's minimum activation
 
 
+_forward_kinematics = eqx.filter_jit(K.forward_kinematics)  # one compiled call, not ~100 eager operations
+
+
 def neck_length(model: Model) -> float:
     """Distance (m) from the T1-C7 joint centre to the atlanto-occipital (C1-skull) joint centre."""
     t = model.topology
-    R, p = eqx.filter_jit(K.forward_kinematics)(model, jnp.zeros(t.n_dof, dtype=model.joints.axis.dtype))
+    R, p = _forward_kinematics(model, jnp.zeros(t.n_dof, dtype=model.joints.axis.dtype))
     J = model.joints
 
     def centre(joint):
