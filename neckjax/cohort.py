@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from scipy.optimize import linprog
 
 from . import kinematics as K
 from . import simulate as S
@@ -188,6 +187,8 @@ def estimate_activations(model: Model, state: str, ligaments: bool = True, log_b
     feasible; the residual of every solution is returned. ``terms``: :func:`balance_terms` of
     this model with these ``ligaments`` and ``log_base``, when they are already at hand.
     """
+    from scipy.optimize import linprog  # here, not with the module: 0.6 s of import
+
     if state not in SCM_ACTIVATION:
         raise ValueError(f"muscle state must be 'relaxed' or 'cocontracted', got {state!r}")
     t = model.topology

@@ -161,7 +161,7 @@ def simulate_coupled(cm: CoupledModel, scenario: S.Scenario, options: S.Options 
         raise ValueError("the mortensen6 variant has a fixed torso")
     y0 = _initial_state(cm, options, scenario)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(coupled_vector_field), S.SOLVERS[options.solver](), t0=scenario.ts[0], t1=scenario.ts[-1],
+        diffrax.ODETerm(coupled_vector_field), S.make_solver(options.solver), t0=scenario.ts[0], t1=scenario.ts[-1],
         dt0=options.dt0, y0=y0, args=(cm, scenario, options), saveat=diffrax.SaveAt(ts=scenario.ts),
         stepsize_controller=options.controller(),
         max_steps=options.max_steps, throw=False,

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .simulate import SOLVERS, Options, initial_state, vector_field
+from .simulate import Options, initial_state, make_solver, vector_field
 
 
 class _Lane(eqx.Module):
@@ -61,7 +61,7 @@ def integrate_queue(models, scenarios, options: Options, lanes: int, ts, n_run=N
     n = jax.tree.leaves(scenarios)[0].shape[0]
     lanes = int(lanes)  # fixed, even with fewer runs: the width shapes the arithmetic
     n_run = n if n_run is None else n_run
-    solver = SOLVERS[options.solver]()
+    solver = make_solver(options.solver)
     controller = options.controller()
     term = diffrax.ODETerm(vector_field)
     m_arr, m_static = eqx.partition(models, eqx.is_array)

@@ -16,8 +16,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import TYPE_CHECKING
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -27,13 +27,15 @@ from jaxtyping import Array, Float
 from . import dynamics
 from . import forces as F
 from . import kinematics as K
-from . import replay
 from . import torso as torso_lib
 from .forces import muscle as muscle_law
 from .forces.ligament import ligament_force
 from .model import Model
 from .spatial import safe_norm
 from .torso import TorsoMotion, base_motion
+
+if TYPE_CHECKING:
+    import diffrax
 
 MUSCLE_MODES = ("none", "rigid", "compliant")
 ADJOINTS = ("replay", "checkpoint")
@@ -93,8 +95,8 @@ class Options:
             raise ValueError(f"load frame must be 'ground' or 'body', got {self.load_frame!r}")
         if self.log_base not in (math.e, 10.0, 10):
             raise ValueError(f"log_base must be e or 10, got {self.log_base!r}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {tuple(SOLVERS)}, got {self.solver!r}")
+        if self.solver not in SOLVER_NAMES:
+            raise ValueError(f"solver must be one of {SOLVER_NAMES}, got {self.solver!r}")
         if self.adjoint not in ADJOINTS:
             raise ValueError(f"adjoint must be one of {ADJOINTS}, got {self.adjoint!r}")
         if not (self.pcoeff >= 0 and self.icoeff > 0):
@@ -103,6 +105,8 @@ class Options:
 
     def controller(self) -> diffrax.PIDController:
         """The step-size controller these options select."""
+        import diffrax
+
         return diffrax.PIDController(rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff)
 
 
@@ -371,14 +375,25 @@ def initial_state(model: Model, options: Options, scenario: Scenario) -> State:
     return State(q=q0, u=u0, fiber=eq.fT, torso=x0)
 
 
-SOLVERS = {"tsit5": diffrax.Tsit5, "bosh3": diffrax.Bosh3, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
-           "kvaerno5": diffrax.Kvaerno5}
+# diffrax is imported where a solve is built, not with this module: a command that runs a stored
+# program (neckjax.executables) never needs it, and it is 0.6 s of start-up
+SOLVER_NAMES = ("tsit5", "bosh3", "dopri8", "dopri5", "kvaerno5")
+
+
+def make_solver(name: str):
+    """A new diffrax solver of the name (one of :data:`SOLVER_NAMES`)."""
+    import diffrax
+
+    return {"tsit5": diffrax.Tsit5, "bosh3": diffrax.Bosh3, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
+            "kvaerno5": diffrax.Kvaerno5}[name]()
 
 
 def _diffeqsolve(model: Model, scenario: Scenario, saveat: diffrax.SaveAt, options: Options):
+    import diffrax
+
     y0 = initial_state(model, options, scenario)
     return diffrax.diffeqsolve(
-        diffrax.ODETerm(vector_field), SOLVERS[options.solver](), t0=scenario.ts[0], t1=scenario.ts[-1],
+        diffrax.ODETerm(vector_field), make_solver(options.solver), t0=scenario.ts[0], t1=scenario.ts[-1],
         dt0=options.dt0, y0=y0, args=(model, scenario, options), saveat=saveat,
         stepsize_controller=options.controller(),
         max_steps=options.max_steps, throw=False,
@@ -390,7 +405,11 @@ def _diffeqsolve(model: Model, scenario: Scenario, saveat: diffrax.SaveAt, optio
 
 
 def _solve(model: Model, scenario: Scenario, options: Options):
-    solver = SOLVERS[options.solver]()
+    import diffrax
+
+    from . import replay
+
+    solver = make_solver(options.solver)
     if options.adjoint == "replay" and isinstance(solver, diffrax.AbstractERK):
         ts, ys, result, stats = replay.replay_solve(
             (model, scenario), solve=functools.partial(_diffeqsolve, options=options), vector_field=vector_field,

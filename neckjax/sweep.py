@@ -30,6 +30,7 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -274,6 +275,113 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
     return Plan(base_model=base, options=opts, runs=runs, points=points, scale_keys=keys, meta=meta)
 
 
+# --- what a repeated call keeps: the built runs and the solver steps they took ---------------------
+
+def _kept_dir():
+    """``<compilation cache>/sweeps``, or None (cache off, or several processes: nothing is kept)."""
+    import jax
+
+    from .executables import executable_dir
+
+    d = executable_dir()
+    return d.parent / "sweeps" if d is not None and jax.process_count() == 1 else None
+
+
+def plan_key(base, spec: dict) -> str | None:
+    """The name under which the plan of a cohort ``spec`` is kept: a hash of the spec, of the base
+    model's arrays and structure, of every file of the cohort directory, of neckjax's sources and
+    of the versions of the libraries that build the runs. None for scenario specs (their plans
+    are quick to build) and for a cohort that is not a directory (make_plan reports it)."""
+    import jax
+    from importlib import metadata
+
+    from .cohort_io import default_cohort_dir
+    from .executables import source_fingerprint
+
+    cdir = spec.get("cohort") if isinstance(spec, dict) else None
+    if "scenarios" in spec or not (cdir in (None, "default") or isinstance(cdir, str)):
+        return None
+    root = default_cohort_dir() if cdir in (None, "default") else Path(cdir)
+    if not root.is_dir():
+        return None
+    h = hashlib.sha256()
+    leaves, treedef = jax.tree.flatten(base)
+    versions = ";".join(f"{p}={metadata.version(p)}" for p in ("numpy", "scipy", "pandas"))
+    for part in (json.dumps(spec, sort_keys=True), str(treedef), source_fingerprint(), versions,
+                 str(jax.config.jax_enable_x64)):
+        h.update(part.encode())
+        h.update(b"\0")
+    for x in leaves:
+        a = np.asarray(x)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    for f in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def kept_plan(base, spec: dict, where: str = "sweep spec", log=print) -> tuple[Plan, bool]:
+    """:func:`make_plan`, or the plan an earlier call with the same inputs built (:func:`plan_key`),
+    kept in ``<compilation cache>/sweeps/``; returns ``(plan, loaded)``. Building the runs of a
+    cohort (subject models, activation programs, loads) takes a second or more and needs scipy;
+    a kept plan loads in a few hundredths. An unreadable entry is built again."""
+    import pickle
+
+    d = _kept_dir()
+    key = plan_key(base, spec) if d is not None else None
+    path = d / f"plan-{key}.pkl" if key is not None else None
+    if path is not None and path.is_file():
+        try:
+            plan = pickle.loads(path.read_bytes())
+            plan.base_model = base
+            log(f"sweep: {len(plan.points)} scale point(s) x {len(plan.runs)} base run(s) = {plan.n_impacts} "
+                f"impacts ({plan.options.muscles} muscles; runs as built by an earlier call)")
+            return plan, True
+        except Exception:  # noqa: BLE001  (unreadable or stale entry: built again)
+            pass
+    plan = make_plan(base, spec, where, log)
+    if path is not None:
+        import dataclasses
+
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".tmp{os.getpid()}")
+            tmp.write_bytes(pickle.dumps(dataclasses.replace(plan, base_model=None)))
+            os.replace(tmp, path)
+        except Exception:  # noqa: BLE001  (not picklable here, or no room: the sweep still runs)
+            pass
+    return plan, False
+
+
+def _steps_file(h: str) -> Path | None:
+    d = _kept_dir()
+    return d / f"steps-{h}.json" if d is not None else None
+
+
+def remembered_steps(h: str) -> dict:
+    """(point, run) -> solver steps of the impacts of an earlier call of the spec with hash ``h``
+    (only a cost prediction for the queue order; never a result)."""
+    f = _steps_file(h)
+    try:
+        return {(int(p), int(r)): int(st) for p, r, st in json.loads(f.read_text())} if f is not None else {}
+    except (OSError, ValueError, TypeError):
+        return {}
+
+
+def remember_steps(h: str, seen: dict) -> None:
+    f = _steps_file(h)
+    if f is None or not seen:
+        return
+    try:
+        from .io import write_text_atomic
+
+        f.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(json.dumps([[p, r, st] for (p, r), st in sorted(seen.items())]), f)
+    except OSError:
+        pass
+
+
 # --- precision ------------------------------------------------------------------------------------
 
 def cast(tree, dtype):
@@ -361,20 +469,29 @@ def make_kernel(options, mesh, impulses: bool, ts, lanes: int, trajectories: boo
     The output times ``ts`` (shared by every impact of a sweep) are a compile-time constant.
     """
     import jax
+    import jax.numpy as jnp
     from jax.sharding import PartitionSpec as P
 
-    from .refill import integrate_queue
     from .simulate import Trajectory
 
     ts = np.asarray(ts)
 
     def local(models, scenarios, counts):
+        from .refill import integrate_queue  # (and diffrax) when traced, not for a stored program
+
         ys, ts_saved, result, num_steps = integrate_queue(models, scenarios, options, lanes, ts, n_run=counts[0])
         traj = Trajectory(ts=ts_saved, q=ys.q, u=ys.u, fiber=ys.fiber, result=result, num_steps=num_steps)
         if trajectories:  # (empty fields, e.g. rigid tendons' fiber states, are left out)
             return {f: getattr(traj, f) for f in TRAJECTORY_FIELDS if getattr(traj, f).size}
-        return jax.lax.map(lambda a: summarise_one(*a, options, impulses), (models, scenarios, traj),
-                           batch_size=lanes)
+        # summarised in batches of the lane width, the last one filled up with copies of the first
+        # impact: lax.map would do a remainder in a batch of another width, which rounds differently
+        # (an impact's peaks then depended on its place in the chunk; found 2026-12-17)
+        n_slot = jax.tree.leaves(scenarios)[0].shape[0]
+        fill = -n_slot % lanes
+        grow = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], fill, axis=0)])  # noqa: E731
+        out = jax.lax.map(lambda a: summarise_one(*a, options, impulses),
+                          jax.tree.map(grow, (models, scenarios, traj)), batch_size=lanes)
+        return jax.tree.map(lambda x: x[:n_slot], out)
 
     return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P("batch"), P("batch"), P("batch")),
                                  out_specs=P("batch"), check_vma=False))  # no collectives inside
@@ -482,18 +599,22 @@ def predicted_steps(plan: Plan, indices, seen: dict, prior: dict | None = None) 
     return out
 
 
-def queue_order(costs, keys, n_dev: int, slots: int) -> tuple[np.ndarray, np.ndarray]:
+def queue_order(costs, keys, n_dev: int, slots: int, lanes: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """``(order, counts)``: the chunk slot of every impact (``order[pos]`` = index into ``costs``)
     and the number of impacts each device integrates.
 
-    Each device holds ``slots`` positions and integrates its impacts as one queue on a few lanes
-    (:func:`neckjax.refill.integrate_queue`), so every device should get the same amount of work
-    and its dearest impacts should come first (the queue then runs dry evenly). ``costs``
-    (predicted solver steps, None where unknown) sort the impacts, most expensive first, each to
-    the least loaded device that still has room; without any, ``keys`` (e.g. the condition) gather
-    like impacts together and the devices take turns. Positions beyond ``len(costs)`` impacts are
-    padding: they come last on their device and are not integrated (``counts``). The order does
-    not change any impact's result, only the lane width shapes the vectorised code (tested).
+    Each device holds ``slots`` positions and integrates its impacts as one queue on ``lanes``
+    lanes (:func:`neckjax.refill.integrate_queue`: the first ``lanes`` impacts start at once, a
+    lane that finishes takes the next, lanes finishing together in lane order), so a device takes
+    as long as its busiest lane. With ``costs`` (predicted solver steps, None where unknown), the
+    impacts are shared out dearest first, each to the device with the least work and room, then
+    swapped between the busiest and the idlest device while that evens their work out; each
+    device queues its impacts dearest first, then exchanges two places of its queue while that
+    lets its lanes finish sooner (:func:`_lane_finish`: the busiest lane first, then the next).
+    Without any costs, ``keys`` (e.g. the condition) gather like impacts together and the devices
+    take turns. Positions beyond ``len(costs)`` impacts are padding: they come last on their
+    device and are not integrated (``counts``). The order does not change any impact's result,
+    only the lane width shapes the vectorised code (tested).
     """
     n = len(keys)
     if n > n_dev * slots:
@@ -502,26 +623,91 @@ def queue_order(costs, keys, n_dev: int, slots: int) -> tuple[np.ndarray, np.nda
     if known:
         fill = float(np.mean(known))
         c = np.array([fill if x is None else x for x in costs], dtype=float)
-        first = sorted(range(n), key=lambda j: (-c[j], keys[j], j))
+        queues = [_order_queue(sorted(q, key=lambda j: (-c[j], j)), c, lanes) for q in _split_devices(c, n_dev, slots)]
     else:
-        c = np.ones(n)
-        first = sorted(range(n), key=lambda j: (keys[j], j))
-    load, queues = [0.0] * n_dev, [[] for _ in range(n_dev)]
-    for j in first:
-        d = min((d for d in range(n_dev) if len(queues[d]) < slots), key=lambda d: (load[d], d))
-        queues[d].append(j)
-        load[d] += c[j]
+        load, queues = [0] * n_dev, [[] for _ in range(n_dev)]
+        for j in sorted(range(n), key=lambda j: (keys[j], j)):
+            d = min((d for d in range(n_dev) if len(queues[d]) < slots), key=lambda d: (load[d], d))
+            queues[d].append(j)
+            load[d] += 1
     counts = np.array([len(q) for q in queues], dtype=np.int32)
     pad = iter(range(n, n_dev * slots))
     order = [j for q in queues for j in q + [next(pad) for _ in range(slots - len(q))]]
     return np.array(order, dtype=np.int64), counts
 
 
-def pack_queues(items: list, costs: list, keys: list, chunk: int, n_dev: int):
+def _split_devices(c: np.ndarray, n_dev: int, slots: int) -> list:
+    """Impacts of costs ``c`` shared out over ``n_dev`` devices of ``slots`` places each: dearest
+    first to the device with the least work and room, then one-for-one swaps (or moves into a free
+    place) between the busiest and the idlest device while they even the two out."""
+    work, devs = np.zeros(n_dev), [[] for _ in range(n_dev)]
+    for j in sorted(range(len(c)), key=lambda j: (-c[j], j)):
+        d = min((d for d in range(n_dev) if len(devs[d]) < slots), key=lambda d: (work[d], d))
+        devs[d].append(j)
+        work[d] += c[j]
+    for _ in range(4 * len(c) if len(c) <= 256 else 0):  # quadratic per swap: small chunks only
+        hi, lo = int(np.argmax(work)), int(np.argmin(work))
+        gap, best = work[hi] - work[lo], None
+        for x in devs[hi]:
+            for y in devs[lo] + ([None] if len(devs[lo]) < slots else []):
+                delta = c[x] - (0.0 if y is None else c[y])
+                if 0 < delta < gap and (best is None or abs(gap - 2 * delta) < best[0]):
+                    best = (abs(gap - 2 * delta), x, y)
+        if best is None:
+            break
+        _, x, y = best
+        devs[hi].remove(x)
+        devs[lo].append(x)
+        work[hi] += (0.0 if y is None else c[y]) - c[x]
+        work[lo] += c[x] - (0.0 if y is None else c[y])
+        if y is not None:
+            devs[lo].remove(y)
+            devs[hi].append(y)
+    return devs
+
+
+def _lane_finish(queue, c: np.ndarray, lanes: int) -> tuple:
+    """When each lane finishes ``queue`` (costs ``c``), latest first: the first ``lanes`` impacts
+    start at once, a lane that finishes takes the next, lanes finishing together in lane order."""
+    import heapq
+
+    free = [(0.0, k) for k in range(lanes)]
+    for j in queue:
+        t, k = heapq.heappop(free)
+        heapq.heappush(free, (t + c[j], k))
+    return tuple(sorted((t for t, _ in free), reverse=True))
+
+
+def _order_queue(queue: list, c: np.ndarray, lanes: int, passes: int = 10) -> list:
+    """``queue`` with two places exchanged at a time while that makes its lanes finish sooner
+    (the later finishes compared first, :func:`_lane_finish`); queues longer than 64 stay as
+    they are (the search is cubic in the length)."""
+    q, n = list(queue), len(queue)
+    if n > 64 or n <= lanes:
+        return q
+    best = _lane_finish(q, c, lanes)
+    for _ in range(passes):
+        better = False
+        for i in range(n):
+            for j in range(i + 1, n):
+                if c[q[i]] == c[q[j]]:
+                    continue
+                q[i], q[j] = q[j], q[i]
+                f = _lane_finish(q, c, lanes)
+                if f < best:
+                    best, better = f, True
+                else:
+                    q[i], q[j] = q[j], q[i]
+        if not better:
+            break
+    return q
+
+
+def pack_queues(items: list, costs: list, keys: list, chunk: int, n_dev: int, lanes: int = 1):
     """``(padded, order, counts)``: ``items`` filled up to ``chunk`` with copies of the last one
     (padding, not integrated), and the slot order and per-device counts of :func:`queue_order`,
     so that slot ``pos`` holds ``padded[order[pos]]``."""
-    order, counts = queue_order(list(costs), list(keys), n_dev, chunk // n_dev)
+    order, counts = queue_order(list(costs), list(keys), n_dev, chunk // n_dev, lanes)
     return list(items) + [items[-1]] * (chunk - len(items)), order, counts
 
 
@@ -542,7 +728,7 @@ def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | N
     lanes = lanes or AUTO_LANES.get(devices[0].platform, AUTO_LANES["cpu"])
     chunk = -(-n // len(devices)) * len(devices)
     padded, order, counts = pack_queues(list(range(n)), list(costs) if costs is not None else [None] * n,
-                                        list(keys), chunk, len(devices))
+                                        list(keys), chunk, len(devices), lanes)
     rows = np.asarray([padded[j] for j in order])
     take = lambda x: np.asarray(x)[rows]  # noqa: E731
     args = (_to_global(jax.tree.map(take, models), mesh), _to_global(jax.tree.map(take, scenarios), mesh),
@@ -675,7 +861,7 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
 
     # the program this spec ran last time loads in the background while the plan is built
     prefetch = Prefetch(f"sweep|{h}|{[d.id for d in mesh.devices.flat]}", list(mesh.devices.flat))
-    plan = make_plan(base, spec, log=log if writer else (lambda *a: None))
+    plan, _ = kept_plan(base, spec, log=log if writer else (lambda *a: None))
     impulses = impulses and plan.meta.get("source") == "cohort"  # scenarios have no impact plane
     n = plan.n_impacts
     meta_path = out / "sweep.json"
@@ -735,7 +921,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
             f"{int(done.sum())} chunk(s) already done")
     timing = []
     computed = 0
-    seen = _steps_on_disk(plan, out, n_chunks, done) if writer else {}  # (point, run) -> solver steps
+    # (point, run) -> solver steps: of this sweep's finished chunks, else of an earlier call of the spec
+    seen = {**remembered_steps(h), **_steps_on_disk(plan, out, n_chunks, done)} if writer else {}
     if plan.meta.get("source") == "cohort":  # before any is computed: the study's typical steps per condition
         from .study import TYPICAL_STEPS as prior
     else:
@@ -749,7 +936,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         indices = [k * chunk + j for j in range(chunk)]
         real = [i for i in indices if i < n]
         padded, order, counts = pack_queues(real, predicted_steps(plan, real, seen, prior),
-                                            [plan.runs[plan.impact(i)[1]].condition for i in real], chunk, n_dev)
+                                            [plan.runs[plan.impact(i)[1]].condition for i in real], chunk, n_dev,
+                                            lanes)
         if jax.process_count() > 1:  # process 0's order (it alone read the finished chunks' steps)
             from jax.experimental import multihost_utils
 
@@ -764,6 +952,7 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         for i, steps in zip(real, res["num_steps"]):
             seen[plan.impact(i)] = int(steps)
         if writer:
+            remember_steps(h, seen)
             import pandas as pd
 
             from .io import write_csv_atomic

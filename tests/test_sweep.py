@@ -144,7 +144,7 @@ def test_sweep_and_study_commands_make_one_host_device_per_core():
     assert sweep_host_devices(["sweep", "s.json"], {}, cores=1) is None
 
 
-def test_queue_order_balances_devices_dearest_first():
+def test_queue_order_balances_devices_and_lanes():
     # 8 impacts, 2 devices x 5 slots: the dearest first, each to the least loaded device with room
     costs = [100, 5000, 120, 4000, 900, 1000, 130, 110]
     order, counts = W.queue_order(costs, ["x"] * 8, n_dev=2, slots=5)
@@ -156,6 +156,16 @@ def test_queue_order_balances_devices_dearest_first():
     assert order.tolist() == [0, 4, 1, 5, 2, 6, 3, 7] and counts.tolist() == [4, 4]
     with pytest.raises(ValueError, match="do not fit"):
         W.queue_order([None] * 9, ["x"] * 9, n_dev=2, slots=4)
+    # one device, 2 lanes: dearest first (5 | 4, then 3, 3, 3) ends at 10; the queue [5, 3, 3, 4, 3]
+    # gives lane 0 5 + 4 and lane 1 3 + 3 + 3, both ending at 9
+    costs = [5, 4, 3, 3, 3]
+    assert W._lane_finish([0, 1, 2, 3, 4], np.array(costs, float), 2) == (10.0, 8.0)
+    order, counts = W.queue_order(costs, ["x"] * 5, n_dev=1, slots=5, lanes=2)
+    assert W._lane_finish(order.tolist(), np.array(costs, float), 2) == (9.0, 9.0) and counts.tolist() == [5]
+    # devices of 3 places: dearest first gives 9 + 4 + 1 | 5 + 4 + 1 (14 | 10); swapping 4 for 1 evens them out
+    c = [9, 5, 4, 4, 1, 1]
+    devs = W._split_devices(np.array(c, float), 2, 3)
+    assert sorted(sum(c[j] for j in d) for d in devs) == [11, 13] and sorted(map(len, devs)) == [3, 3], devs
     # history: the same base run at the nearest computed scale point
     plan = W.Plan(base_model=None, options=None, runs=[W.BaseRun("", c, None, None) for c in "ab"],
                   points=[{}, {}, {}], scale_keys=())
@@ -184,6 +194,14 @@ def test_queue_order_does_not_change_results(model):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(c)):
         assert np.array_equal(np.asarray(x)[:3], np.asarray(y)[:3])
     assert int(c["num_steps"][3]) == 0 and int(a["num_steps"][3]) > 0
+    # 3 slots on 2 lanes: the summaries of the third slot are computed in a batch of the lane
+    # width too (a remainder batch of width 1 rounds differently), so its place does not matter
+    compiled, _ = W.compile_chunk(plan, 3, jnp.float64, mesh, False, 2)
+    three = [run([0, 1, 2], k=3), run([1, 2, 0], k=3), run([2, 0, 1], k=3)]
+    for perm, out in zip(([0, 1, 2], [1, 2, 0], [2, 0, 1]), three):
+        back = np.argsort(perm)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(out)):
+            assert np.array_equal(np.asarray(x)[:3], np.asarray(y)[back])
 
 
 def test_queue_equals_vmapped_groups(model):
@@ -216,3 +234,46 @@ def test_queue_equals_vmapped_groups(model):
         assert np.array_equal(np.asarray(ys.q[j]), np.asarray(traj.q[0]))
         assert np.array_equal(np.asarray(ts_saved[j]), np.asarray(traj.ts[0]))
         assert int(steps2[j]) == int(traj.num_steps[0]) and int(result[j]) == int(traj.result[0])
+
+
+def test_kept_plan_is_the_built_plan(model, tmp_path):
+    """A cohort sweep's runs are kept in the compilation cache: the second call loads the plan
+    the first built (the same chunk inputs, bit for bit); another cohort file, an unreadable
+    entry or no cache builds it again. The solver steps of a call are kept as the next call's
+    queue costs."""
+    import shutil
+
+    from neckjax.cohort_io import default_cohort_dir
+
+    cohort = tmp_path / "cohort"
+    shutil.copytree(default_cohort_dir(), cohort)
+    spec = {"cohort": str(cohort), "subjects": ["SYN01"], "conditions": ["lateral_relaxed", "extension_cocontracted"]}
+    was = jax.config.jax_compilation_cache_dir
+    try:
+        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is False  # no cache: nothing kept
+        assert W._kept_dir() is None
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "cache"))
+        logs = []
+        a, loaded_a = W.kept_plan(model, spec, log=logs.append)
+        b, loaded_b = W.kept_plan(model, spec, log=logs.append)
+        assert (loaded_a, loaded_b) == (False, True) and "built by an earlier call" in logs[-1]
+        assert b.base_model is model and b.n_impacts == a.n_impacts == 2
+        for x, y in zip(jax.tree.leaves(W.chunk_inputs(a, [0, 1], jnp.float64)),
+                        jax.tree.leaves(W.chunk_inputs(b, [0, 1], jnp.float64))):
+            assert np.array_equal(np.asarray(x), np.asarray(y))
+        assert [r.run.condition for r in b.runs] == ["lateral_relaxed", "extension_cocontracted"]
+        assert np.array_equal(b.runs[1].run.activation, a.runs[1].run.activation)
+        # another cohort: another key
+        subjects = cohort / "subjects.csv"
+        subjects.write_text(subjects.read_text().replace("SYN01,", "SYN01,", 1) + "\n")
+        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is False
+        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is True
+        for f in (tmp_path / "cache" / "sweeps").glob("plan-*.pkl"):
+            f.write_bytes(b"not a plan")
+        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is False
+        # the steps of a call: the next call's costs
+        assert W.remembered_steps("abc") == {}
+        W.remember_steps("abc", {(0, 1): 1200, (2, 0): 40})
+        assert W.remembered_steps("abc") == {(0, 1): 1200, (2, 0): 40}
+    finally:
+        jax.config.update("jax_compilation_cache_dir", was)
