@@ -833,11 +833,21 @@ def _fmt_s(s: float) -> str:
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
-def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, devices=None) -> dict:
+def start_prefetch(spec: dict, devices):
+    """Start loading, in the background, the program ``spec`` led to last time on ``devices``
+    (:class:`neckjax.executables.Prefetch`); the command line does it before it loads the model."""
+    from .executables import Prefetch
+
+    devices = list(devices)
+    return Prefetch(f"sweep|{spec_hash(spec)}|{[d.id for d in devices]}", devices)
+
+
+def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, devices=None, prefetch=None) -> dict:
     """Run (or resume) a sweep into ``out``; returns a summary dict.
 
     ``max_chunks``: stop after computing this many chunks (for tests; the sweep is resumable).
     ``devices``: the devices to shard over (default: all devices of all processes).
+    ``prefetch``: a :func:`start_prefetch` of this spec on these devices, started earlier.
     In a multi-process run (``jax.distributed``) every process calls this with the same spec;
     process 0 alone reads and writes ``out``.
     """
@@ -857,10 +867,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
     mesh = device_mesh(devices)
     n_dev = mesh.devices.size
     h = spec_hash(spec)
-    from .executables import Prefetch
-
     # the program this spec ran last time loads in the background while the plan is built
-    prefetch = Prefetch(f"sweep|{h}|{[d.id for d in mesh.devices.flat]}", list(mesh.devices.flat))
+    prefetch = prefetch or start_prefetch(spec, list(mesh.devices.flat))
     plan, _ = kept_plan(base, spec, log=log if writer else (lambda *a: None))
     impulses = impulses and plan.meta.get("source") == "cohort"  # scenarios have no impact plane
     n = plan.n_impacts
@@ -1039,11 +1047,13 @@ def _cmd_sweep(args) -> int:
             raise CommandError("--process-id must lie in [0, --num-processes)")
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
+    # loading the stored program (1-2 s, GIL released) starts before the imports and the model
+    prefetch = start_prefetch(spec, device_mesh().devices.flat)
     from .model import load_model
 
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     model = load_model(args.params)
-    res = run_sweep(model, spec, args.out, log=log)
+    res = run_sweep(model, spec, args.out, log=log, prefetch=prefetch)
     if jax.process_index() == 0:
         print(f"sweep of {res['n_impacts']} impacts ({res['n_chunks']} chunks of {res['chunk']}, {res['devices']} "
               f"device(s)) written to {args.out / 'results.csv'} in {res['wall_s']:.0f} s")
