@@ -30,7 +30,6 @@ import hashlib
 import itertools
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -298,7 +297,7 @@ def plan_key(base, spec: dict) -> str | None:
     from .cohort_io import default_cohort_dir
     from .executables import source_fingerprint
 
-    cdir = spec.get("cohort") if isinstance(spec, dict) else None
+    cdir = spec.get("cohort")
     if "scenarios" in spec or not (cdir in (None, "default") or isinstance(cdir, str)):
         return None
     root = default_cohort_dir() if cdir in (None, "default") else Path(cdir)
@@ -344,11 +343,10 @@ def kept_plan(base, spec: dict, where: str = "sweep spec", log=print) -> tuple[P
     if path is not None:
         import dataclasses
 
+        from .io import write_bytes_atomic
+
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_bytes(pickle.dumps(dataclasses.replace(plan, base_model=None)))
-            os.replace(tmp, path)
+            write_bytes_atomic(pickle.dumps(dataclasses.replace(plan, base_model=None)), path)
         except Exception:  # noqa: BLE001  (not picklable here, or no room: the sweep still runs)
             pass
     return plan, False
@@ -960,7 +958,6 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         for i, steps in zip(real, res["num_steps"]):
             seen[plan.impact(i)] = int(steps)
         if writer:
-            remember_steps(h, seen)
             import pandas as pd
 
             from .io import write_csv_atomic
@@ -980,6 +977,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
                 f"impacts/s); {done_impacts}/{n} done ({100 * done_impacts / n:.0f} %), "
                 f"{rate:.2f} impacts/s overall, ETA {_fmt_s(eta)}")
     complete = done_impacts == n
+    if writer and computed:
+        remember_steps(h, seen)  # the next call's queue costs
     if writer and n_chunks and not _chunk_path(out, 0).parent.is_dir():
         _chunk_path(out, 0).parent.mkdir(parents=True, exist_ok=True)
     if writer and complete and not (out / "results.csv").is_file():

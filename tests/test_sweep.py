@@ -265,7 +265,7 @@ def test_kept_plan_is_the_built_plan(model, tmp_path):
         assert np.array_equal(b.runs[1].run.activation, a.runs[1].run.activation)
         # another cohort: another key
         subjects = cohort / "subjects.csv"
-        subjects.write_text(subjects.read_text().replace("SYN01,", "SYN01,", 1) + "\n")
+        subjects.write_text(subjects.read_text() + "\n")  # other bytes, the same subjects
         assert W.kept_plan(model, spec, log=lambda *a: None)[1] is False
         assert W.kept_plan(model, spec, log=lambda *a: None)[1] is True
         for f in (tmp_path / "cache" / "sweeps").glob("plan-*.pkl"):
