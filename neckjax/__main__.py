@@ -24,11 +24,19 @@ def sweep_host_devices(argv, environ, cores=None):
     return None if cores < 2 else f"{flags} --xla_force_host_platform_device_count={cores}".strip()
 
 
-if __name__ == "__main__":
-    _flags = sweep_host_devices(sys.argv[1:], os.environ)
-    if _flags is not None:
-        os.environ["XLA_FLAGS"] = _flags
+def run(argv) -> None:
+    """Run the command line on ``argv`` and exit: ``python -m neckjax`` and the ``neckjax`` script.
+
+    Sets the host-device flag first; it takes effect only if JAX has not started yet.
+    """
+    flags = sweep_host_devices(argv, os.environ)
+    if flags is not None:
+        os.environ["XLA_FLAGS"] = flags
 
     from .cli import main
 
-    raise SystemExit(main())
+    raise SystemExit(main(list(argv)))
+
+
+if __name__ == "__main__":
+    run(sys.argv[1:])

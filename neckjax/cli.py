@@ -60,8 +60,9 @@ def _enable_compilation_cache():
 
 def _cmd_import_osim(args) -> int:
     from .osim import import_osim
+    from .resources import DEFAULT_OSIM
 
-    tables = import_osim(args.osim, args.out, table_s1=args.table_s1)
+    tables = import_osim(args.osim or DEFAULT_OSIM, args.out, table_s1=args.table_s1)
     n = {k: len(v) for k, v in tables.items()}
     print(f"wrote {args.out}: {n['bodies']} bodies, {n['joints']} joints, {n['coordinates']} coordinates, "
           f"{n['muscles']} muscles ({n['muscle_path_points']} path points), {n['bushings']} bushings")
@@ -150,6 +151,10 @@ def _cmd_simulate(args) -> int:
     from .io import read_scenarios, write_csv_atomic
     from .model import load_model
 
+    if args.example is not None:
+        from .resources import example_path
+
+        args.scenario = example_path(args.example)
     specs, is_list = read_scenarios(args.scenario)
     model = load_model(args.params)
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
@@ -228,10 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("import-osim", help="convert an OpenSim .osim model into parameter tables",
                        description="Read an OpenSim 4.x .osim model and write neckjax's parameter tables.")
-    s.add_argument("osim", type=Path, help="the .osim file")
+    s.add_argument("osim", type=Path, nargs="?", default=None,
+                   help="the .osim file (default: the packaged source model, Mortensen et al. 2018)")
     s.add_argument("--out", type=Path, required=True, help="output directory for the tables")
     s.add_argument("--table-s1", type=Path, default=None,
-                   help="Table S1 masses and inertias (default: params/table_s1.csv)")
+                   help="Table S1 masses and inertias (default: the packaged params/table_s1.csv)")
     s.set_defaults(func=_cmd_import_osim)
 
     s = sub.add_parser("pose-analysis", help="muscle and ligament lengths, speeds and moment arms for many poses",
@@ -240,17 +246,24 @@ def build_parser() -> argparse.ArgumentParser:
                                    "<coordinate>_speed (rad/s); missing ones are 0.")
     s.add_argument("poses", type=Path, help="POSES.csv")
     s.add_argument("--out", type=Path, required=True, help="output CSV")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.set_defaults(func=_cmd_pose_analysis)
 
+    from .resources import example_names
+
     s = sub.add_parser("simulate", help="forward simulation of one scenario or a batch",
                        description="Integrate SCENARIO.json (one scenario object, or a list run as batches) "
-                                   "and write DIR/trajectory.csv (a list: DIR/<name>/trajectory.csv and "
-                                   "DIR/runs.csv). Nothing is written unless every run succeeded.")
-    s.add_argument("scenario", type=Path, help="SCENARIO.json (format: README, 'Scenarios')")
+                                   "or a packaged example, and write DIR/trajectory.csv (a list: "
+                                   "DIR/<name>/trajectory.csv and DIR/runs.csv). Nothing is written unless "
+                                   "every run succeeded.")
+    what = s.add_mutually_exclusive_group(required=True)
+    what.add_argument("scenario", type=Path, nargs="?", default=None,
+                      help="SCENARIO.json (format: README, 'Scenarios')")
+    what.add_argument("--example", choices=example_names(), default=None, metavar="NAME",
+                      help="run a packaged example scenario instead: " + ", ".join(example_names()))
     s.add_argument("--out", type=Path, required=True, help="output directory")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true", help="no progress messages")
     s.add_argument("--variant", choices=("kuo20", "mortensen6"), default="kuo20",
@@ -263,7 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "analysis, tables and figures (README: 'The study').")
     s.add_argument("--cohort", type=Path, default=None, help="cohort directory (default: the embedded, synthetic one)")
     s.add_argument("--out", type=Path, required=True, help="output directory (replaced as a whole)")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
     s.add_argument("--muscles", choices=("rigid", "compliant"), default="rigid")
     s.add_argument("--log-base", choices=("e", "10"), default="e", help="base of the ligament rate law's log")
     s.add_argument("--strength-reference", choices=("paper", "model"), default="paper",
@@ -297,4 +310,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console_main() -> None:
-    raise SystemExit(main())
+    """The ``neckjax`` console script: exactly ``python -m neckjax`` (host devices included)."""
+    from .__main__ import run
+
+    run(sys.argv[1:])

@@ -1,6 +1,6 @@
 """Cohort data: the directory format, its validating reader, and the embedded default cohort.
 
-A cohort is a directory (the format is documented in ``cohorts/README.md``)::
+A cohort is a directory (the format is documented in ``neckjax/data/cohorts/README.md``)::
 
     cohort.json                          {"name", "synthetic", "description", "sources"}
     subjects.csv                         subject, sex, mass_kg, neck_length_m,
@@ -25,8 +25,7 @@ import numpy as np
 import pandas as pd
 
 from .io import read_table
-
-COHORTS_DIR = Path(__file__).resolve().parent.parent / "cohorts"
+from .resources import COHORTS_DIR, DEFAULT_COHORT_DIR  # noqa: F401  (the packaged cohorts)
 
 # direction x muscle state: the paper's four experimental conditions
 CONDITIONS = ("extension_relaxed", "extension_cocontracted", "lateral_relaxed", "lateral_cocontracted")
@@ -42,8 +41,8 @@ METADATA_KEYS = {"name": str, "synthetic": bool, "description": str, "sources": 
 
 
 def default_cohort_dir() -> Path:
-    """The embedded cohort, ``cohorts/default`` at the repository root (synthetic; see its README)."""
-    return COHORTS_DIR / "default"
+    """The embedded cohort, packaged as ``neckjax/data/cohorts/default`` (synthetic; see its README)."""
+    return DEFAULT_COHORT_DIR
 
 
 @dataclass(frozen=True)
@@ -178,7 +177,7 @@ def _read_series(path: Path, schema: dict[str, str]) -> np.ndarray:
 
 
 def read_cohort(path: str | Path) -> Cohort:
-    """Read and validate a cohort directory (format: ``cohorts/README.md``).
+    """Read and validate a cohort directory (format: ``neckjax/data/cohorts/README.md``).
 
     Everything is checked before anything is returned: cohort.json keys and types; subjects.csv
     columns, finite positive mass/length/strengths, sex F/M, unique ids, dominant side L/R;

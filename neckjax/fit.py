@@ -408,13 +408,17 @@ def _sha256(path: Path) -> str | dict:
 
 
 def _display_path(p) -> str:
-    """A path as given, or relative to the repository when inside it (no machine paths in reports)."""
-    from .io import PARAMS_DIR
+    """A path without the machine's part (for reports): the packaged data as ``neckjax/data/...``,
+    a path inside the working directory relative to it, any other as given."""
+    from .resources import DATA_DIR
 
-    try:
-        return str(Path(p).resolve().relative_to(PARAMS_DIR.parent))
-    except ValueError:
-        return str(p)
+    q = Path(p).resolve()
+    for base, prefix in ((DATA_DIR, Path("neckjax") / "data"), (Path.cwd().resolve(), Path())):
+        try:
+            return str(prefix / q.relative_to(base))
+        except ValueError:
+            pass
+    return str(p)
 
 
 def provenance(problem: Problem, settings: FitSettings, argv, params=None) -> dict:
@@ -628,7 +632,7 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--ratio-column", default="ratio",
                    help="rate: the column to fit (e.g. ratio_q1, ratio_q3); rows without a value are left out")
     s.add_argument("--note", default="", help="a line on the data for the report (e.g. that they are synthetic)")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
     s.add_argument("--quiet", action="store_true")
 
 

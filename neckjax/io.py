@@ -1,4 +1,4 @@
-"""All file I/O of neckjax: the parameter tables of ``params/``, pose tables, results.
+"""All file I/O of neckjax: the parameter tables (the packaged ``neckjax/data/params/`` by default), pose tables, results.
 
 Tables name their unit in the column (``_m``, ``_mm``, ``_mm2``, ``_MPa``, ``_kgm2``); this
 module is the only place that converts them to SI. Every reader validates what it reads and
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
+from .resources import PARAMS_DIR  # noqa: F401  (the packaged tables; re-exported)
 
 # column -> check: "str", "float" (finite), "pos" (> 0), "nonneg" (>= 0), "int", "bool"
 SCHEMAS = {
@@ -112,7 +112,7 @@ def read_table(path: str | Path, schema: dict[str, str] | str) -> pd.DataFrame:
 
 
 def load_params(params_dir: str | Path | None = None, bodies: str = "bodies") -> dict[str, pd.DataFrame]:
-    """Read and check every table of a params directory (``params/`` by default)."""
+    """Read and check every table of a params directory (the packaged ``neckjax/data/params/`` by default)."""
     d = Path(params_dir) if params_dir is not None else PARAMS_DIR
     names = ["joints", "coordinates", "muscles", "muscle_path_points", "bushings", "ligaments"]
     tables = {n: read_table(d / f"{n}.csv", n) for n in names}

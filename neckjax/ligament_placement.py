@@ -37,11 +37,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import io
+from . import io, resources
 
-REPO = Path(__file__).resolve().parent.parent
-DEFAULT_GEOMETRY = REPO.parent / "shared" / "models" / "mortensen2018" / "Geometry"
-DEFAULT_TABLE = REPO.parent / "shared" / "ligaments-tables-S2-S3.csv"
+DEFAULT_GEOMETRY = resources.GEOMETRY_DIR  # the packaged bone meshes of the source .osim
+DEFAULT_TABLE = resources.LIGAMENT_TABLES_CSV  # the packaged Tables S2-S3
 
 MM = 1e-3
 MAX_OFF_SURFACE = 2.0 * MM  # an attachment may sit this far from its bone surface
@@ -1131,9 +1130,9 @@ def main(argv: list[str] | None = None) -> int:
                                 description="Place the 80 ligament elements on vertebral landmarks of the "
                                             "bone meshes and write params/ligaments.csv.")
     p.add_argument("--geometry", type=Path, default=DEFAULT_GEOMETRY,
-                   help="folder of the .vtp bone meshes (default ../shared/models/mortensen2018/Geometry)")
+                   help="folder of the .vtp bone meshes (default: the packaged meshes)")
     p.add_argument("--table", type=Path, default=DEFAULT_TABLE,
-                   help="Tables S2-S3 of Kuo et al. (default ../shared/ligaments-tables-S2-S3.csv)")
+                   help="Tables S2-S3 of Kuo et al. (default: the packaged table)")
     p.add_argument("--params", type=Path, default=None,
                    help="model tables giving the neutral posture (default params/)")
     p.add_argument("--out", type=Path, default=io.PARAMS_DIR / "ligaments.csv", help="output CSV")

@@ -1,6 +1,6 @@
 """The head-neck model as one pytree: static topology + array parameters.
 
-``load_model()`` builds the paper's 20-DOF model from the tables in ``params/``:
+``load_model()`` builds the paper's 20-DOF model from its parameter tables (packaged in ``neckjax/data/params/``):
 
 - bodies ``spine`` (the torso: T1 and below, with ribcage, scapulae and clavicles welded to it;
   fixed to ground), ``cerv7`` ... ``cerv1``, ``skull`` (jaw welded);
@@ -335,10 +335,10 @@ def build_model(tables: dict, locked: tuple[str, ...] = LOCKED_20DOF, dtype=None
 
 def load_model(params_dir: str | Path | None = None, *, inertias: str = "table_s1",
                locked: tuple[str, ...] = LOCKED_20DOF, dtype=None) -> Model:
-    """Load the paper's 20-DOF head-neck model from ``params/``.
+    """Load the paper's 20-DOF head-neck model from its parameter tables.
 
     Args:
-        params_dir: directory of the parameter tables (the repository's ``params/`` by default).
+        params_dir: directory of the parameter tables (the packaged ``neckjax/data/params/`` by default).
         inertias: ``"table_s1"`` (masses and inertias of the paper's Table S1, the default) or
             ``"osim"`` (the .osim's own, with the non-physical vertebral inertias).
         locked: coordinates locked at zero (the paper's 20-DOF variant by default).

@@ -30,6 +30,7 @@ import pandas as pd
 
 from . import units
 from .io import read_xml, write_csv_atomic, write_text_atomic
+from .resources import TABLE_S1_CSV
 from .spatial import np_euler_xyz
 
 # Muscle groups of the paper (Kuo et al., Fig. 2), by .osim name prefix. Multifidus, the paper's
@@ -345,7 +346,7 @@ def import_osim(path: str | Path, out: str | Path, table_s1: str | Path | None =
     bodies_osim = pd.DataFrame(rows_osim)
 
     # --- bodies (Table S1 masses and inertias, .osim mass centres) ----------------------------
-    s1_path = Path(table_s1) if table_s1 is not None else Path(__file__).resolve().parent.parent / "params" / "table_s1.csv"
+    s1_path = Path(table_s1) if table_s1 is not None else TABLE_S1_CSV
     s1 = pd.read_csv(s1_path, comment="#")
     missing = set(order) - set(s1["body"])
     if missing:

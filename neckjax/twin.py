@@ -15,9 +15,7 @@ import numpy as np
 
 from .io import PARAMS_DIR, read_table
 from .model import LOCKED_20DOF
-
-DEFAULT_OSIM = Path(__file__).resolve().parent.parent.parent / "shared" / "models" / "mortensen2018" / \
-    "HYOID_1.2_ScaledStrenght_UpdatedInertia.osim"
+from .resources import DEFAULT_OSIM  # noqa: F401  (the packaged source .osim)
 
 
 def _osim():

@@ -10,10 +10,11 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+from neckjax import resources  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
-SHARED = REPO.parent / "shared"
 DATA = Path(__file__).resolve().parent / "data"
-OSIM = SHARED / "models" / "mortensen2018" / "HYOID_1.2_ScaledStrenght_UpdatedInertia.osim"
+OSIM = resources.DEFAULT_OSIM  # the packaged source .osim
 
 
 @pytest.fixture(scope="session")

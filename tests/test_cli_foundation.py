@@ -7,13 +7,14 @@ import warnings
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import OSIM, REPO
+from conftest import OSIM
 
 from neckjax import kinematics as K
+from neckjax import resources
 from neckjax.cli import main
 from neckjax.osim import sha256
 
-PARAMS = REPO / "params"
+PARAMS = resources.PARAMS_DIR
 GENERATED = ["bodies", "bodies_osim", "joints", "coordinates", "muscles", "muscle_path_points", "bushings", "couplers"]
 
 

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import REPO
 
 from neckjax.cli import main
+from neckjax.resources import example_path
 
-EXAMPLE = json.loads((REPO / "examples" / "posterior_impact.json").read_text())
+EXAMPLE = json.loads(example_path("posterior_impact").read_text())
 
 
 def short(**changes):

@@ -17,9 +17,13 @@ from neckjax import targets as T
 from neckjax.cli import main
 from neckjax.fit import FitInterrupted, FitSettings, build_problem, objective, optimize
 from neckjax.model import scale_model
+from neckjax.resources import PARAMS_DIR, example_path
 
 ROOT = Path(__file__).resolve().parent.parent
-MATTUCCI = ROOT.parent / "shared" / "data" / "mattucci2012-quasistatic"
+# the Mattucci 2012 raw curves (GPL-3.0): the repository's data folder, not in the package
+MATTUCCI = ROOT / "data" / "mattucci2012-quasistatic"
+# the published Mattucci & Cronin 2015 table, with its citation
+MC2015_TABLE = ROOT / "tests" / "data" / "literature" / "mattucci_cronin_2015.md"
 
 
 def _quiet(*a):
@@ -94,10 +98,10 @@ def test_mattucci_specimens_map_onto_elements(model):
 
 
 def test_characteristic_curve_parameters_match_the_literature_table():
-    """params/mattucci_cronin_2015.csv is the LITERATURE.md section 1 table (toe and linear
-    columns), number for number; the curve is the published formula on each region."""
-    df = pd.read_csv(ROOT / "params" / "mattucci_cronin_2015.csv", comment="#").set_index("ligament")
-    rows = [ln for ln in (ROOT.parent / "shared" / "LITERATURE.md").read_text().splitlines()
+    """params/mattucci_cronin_2015.csv is the published table (tests/data/literature, toe and
+    linear columns), number for number; the curve is the published formula on each region."""
+    df = pd.read_csv(PARAMS_DIR / "mattucci_cronin_2015.csv", comment="#").set_index("ligament")
+    rows = [ln for ln in MC2015_TABLE.read_text().splitlines()
             if ln.startswith("| ") and ln.split("|")[1].strip() in T.MATTUCCI_GROUPS]
     assert len(rows) == 5
     for ln in rows:
@@ -175,7 +179,7 @@ def test_fit_cli_writes_results_and_resumes(tmp_path, capsys):
 @pytest.mark.parametrize("case", ["unknown_key", "key_not_for_kind", "columns", "nan", "empty", "unsorted"])
 def test_fit_bad_input(case, tmp_path, capsys):
     out = tmp_path / "out"
-    scen = ROOT / "examples" / "posterior_impact.json"
+    scen = example_path("posterior_impact")
     args = {"unknown_key": ["--target", str(ROOT / "fits" / "data" / "rate_c6c7_shear.csv"), "--fit", "m_rat"],
             "key_not_for_kind": ["--target", str(ROOT / "fits" / "data" / "rate_c6c7_shear.csv"), "--fit", "F0"]}
     if case in ("columns", "nan", "unsorted"):
@@ -209,7 +213,7 @@ def recovery_files(tmp_path_factory):
     """A 300 ms posterior impact simulated with m_rate x0.5 and E_lin:AF x1.3 (the 'measured'
     trajectory), written by the simulate command, and the same scenario without the factors."""
     d = tmp_path_factory.mktemp("recovery")
-    spec = json.loads((ROOT / "examples" / "posterior_impact.json").read_text())
+    spec = json.loads((example_path("posterior_impact")).read_text())
     (d / "scenario.json").write_text(json.dumps(spec))
     truth = dict(spec, scale={"m_rate": 0.5, "E_lin:AF": 1.3})
     (d / "truth.json").write_text(json.dumps(truth))

@@ -12,13 +12,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import REPO, SHARED
-from neckjax import io, kinematics
+from neckjax import io, kinematics, resources
 from neckjax import ligament_placement as lp
 
-CSV = REPO / "params" / "ligaments.csv"
-TABLE = SHARED / "ligaments-tables-S2-S3.csv"
-GEOMETRY = SHARED / "models" / "mortensen2018" / "Geometry"
+CSV = resources.PARAMS_DIR / "ligaments.csv"
+TABLE = resources.LIGAMENT_TABLES_CSV
+GEOMETRY = resources.GEOMETRY_DIR
 
 GROUPS = ("ALL", "PLL", "LF", "CL", "ISL", "LN", "AF", "CLT", "AL", "API", "TM")
 LOWER = ("T1C7", "C7C6", "C6C5", "C5C4", "C4C3", "C3C2")
@@ -154,10 +153,10 @@ def test_neutral_lengths_equal_rest_lengths(lig, neutral):
 
 
 def test_readme_table_is_current(lig):
-    text = (REPO / "params" / "README.md").read_text()
+    text = (resources.PARAMS_DIR / "README.md").read_text()
     assert lp.readme_table(text) == lp.render_table(lig)
     assert "4071466939c7bcde6fd7f100bf59427704e61e9add539dd9bd0b7194bd4f1469" in text
-    notice = (SHARED / "models" / "mortensen2018" / "LICENSE").read_text().split("\n")
+    notice = (resources.MORTENSEN2018_DIR / "LICENSE").read_text().split("\n")
     for line in (s.strip() for s in notice):
         if line:
             assert line in text

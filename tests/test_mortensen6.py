@@ -17,7 +17,7 @@ from conftest import DATA
 from neckjax.cli import main
 from neckjax.coupled import (INDEPENDENT, build_coupled_scenario, coupling_matrix, load_coupled_model,
                              simulate_coupled)
-from neckjax.io import read_table
+from neckjax.io import PARAMS_DIR, read_table
 
 TRAJ_TOL = 1e-4  # rad, all 24 coordinates, every output sample (observed ~3e-7)
 
@@ -47,7 +47,7 @@ def test_coupling_matrix_is_the_osim_couplers(cm):
     full = cm.model.topology.coordinate_names
     assert cm.independent == INDEPENDENT and len(full) == 24
     P = np.asarray(cm.P)
-    couplers = read_table(DATA.parent.parent / "params" / "couplers.csv", dict.fromkeys(
+    couplers = read_table(PARAMS_DIR / "couplers.csv", dict.fromkeys(
         ("constraint", "independent", "dependent", "function"), "str") | {"x": "float", "y": "float"})
     assert couplers["constraint"].nunique() == 18
     for _, rows in couplers.groupby("constraint"):

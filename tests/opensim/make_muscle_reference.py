@@ -24,8 +24,8 @@ Contents
     pennation angle, d fT/dt are recorded, and for the compliant tendon also the fT that
     ``Model.equilibrateMuscles`` finds at the same path length, speed and activation (NaN where
     OpenSim throws because the residual has the same sign at fT = 0 and 5).
-    It also records what ``replaceMuscles`` gives the muscles of the .osim (if the shared model
-    directory sits beside the repository).
+    It also records what ``replaceMuscles`` gives the muscles of the .osim (the packaged source
+    model).
 """
 
 from __future__ import annotations
@@ -35,11 +35,10 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
+from neckjax.resources import DEFAULT_OSIM
+
 OUT = Path(__file__).resolve().parents[1] / "data" / "opensim_muscle_reference.npz"
-OSIM = (
-    Path(__file__).resolve().parents[3]
-    / "shared" / "models" / "mortensen2018" / "HYOID_1.2_ScaledStrenght_UpdatedInertia.osim"
-)
+OSIM = DEFAULT_OSIM
 
 # name: (max_isometric_force N, optimal_fiber_length m, tendon_slack_length m,
 #        pennation_angle_at_optimal rad), as in the .osim.
