@@ -1,7 +1,8 @@
 """Import of an OpenSim 4.x model file (.osim) into neckjax's parameter tables.
 
-``python -m neckjax import-osim PATH --out DIR`` reads the Mortensen et al. 2018 head-neck
-model (or any .osim of the same structure) and writes the tables of ``params/``:
+``neckjax import-osim [PATH] --out DIR`` reads the Mortensen et al. 2018 head-neck
+model (the packaged copy without PATH, or any .osim of the same structure) and writes the tables
+of ``neckjax/data/params/``:
 
 - ``bodies.csv``       masses and inertias of Table S1 (default), mass centres of the .osim
 - ``bodies_osim.csv``  the .osim's own masses and inertias (alternative)
