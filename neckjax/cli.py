@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "<coordinate>_speed (rad/s); missing ones are 0.")
     s.add_argument("poses", type=Path, help="POSES.csv")
     s.add_argument("--out", type=Path, required=True, help="output CSV")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: packaged tables)")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.set_defaults(func=_cmd_pose_analysis)
 
@@ -263,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--example", choices=example_names(), default=None, metavar="NAME",
                       help="run a packaged example scenario instead: " + ", ".join(example_names()))
     s.add_argument("--out", type=Path, required=True, help="output directory")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: packaged tables)")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true", help="no progress messages")
     s.add_argument("--variant", choices=("kuo20", "mortensen6"), default="kuo20",
@@ -276,7 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "analysis, tables and figures (README: 'The study').")
     s.add_argument("--cohort", type=Path, default=None, help="cohort directory (default: the embedded, synthetic one)")
     s.add_argument("--out", type=Path, required=True, help="output directory (replaced as a whole)")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: packaged tables)")
     s.add_argument("--muscles", choices=("rigid", "compliant"), default="rigid")
     s.add_argument("--log-base", choices=("e", "10"), default="e", help="base of the ligament rate law's log")
     s.add_argument("--strength-reference", choices=("paper", "model"), default="paper",

@@ -448,7 +448,7 @@ def add_parser(subparsers) -> None:
     s.add_argument("--scale", default=None,
                    help='scale factors as a JSON object (\'{"E_lin:ALL": 1.2}\') or a JSON file; keys as a '
                         "scenario's \"scale\"")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: packaged tables)")
     s.add_argument("--cohort", type=Path, default=None, help="cohort directory (with --subject)")
     s.add_argument("--subject", default=None, help="export this cohort subject's scaled model")
     s.add_argument("--muscles", choices=("rigid", "compliant"), default="rigid", help="tendon model")

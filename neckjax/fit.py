@@ -632,7 +632,7 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--ratio-column", default="ratio",
                    help="rate: the column to fit (e.g. ratio_q1, ratio_q3); rows without a value are left out")
     s.add_argument("--note", default="", help="a line on the data for the report (e.g. that they are synthetic)")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: packaged tables)")
     s.add_argument("--quiet", action="store_true")
 
 

@@ -1,4 +1,4 @@
-"""All file I/O of neckjax: the parameter tables (the packaged ``neckjax/data/params/`` by default), pose tables, results.
+"""All file I/O of neckjax: the parameter tables (``neckjax/data/params/`` by default), pose tables, results.
 
 Tables name their unit in the column (``_m``, ``_mm``, ``_mm2``, ``_MPa``, ``_kgm2``); this
 module is the only place that converts them to SI. Every reader validates what it reads and

@@ -311,6 +311,6 @@ def add_parser(sub):
     s.add_argument("--law", choices=("smooth", "exact"), default="smooth",
                    help="ligament law: the smooth (C2) variant (default; derivatives are defined) or eq. 3-4 as written")
     s.add_argument("--out", type=Path, required=True, help="output directory (replaced as a whole)")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: packaged tables)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=run)

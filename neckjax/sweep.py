@@ -1022,7 +1022,7 @@ def add_parser(subparsers) -> None:
                     "interrupted sweep resumes where it stopped (README: 'Sweeps').")
     s.add_argument("spec", type=Path, help="SPEC.json (format: README, 'Sweeps')")
     s.add_argument("--out", type=Path, required=True, help="output directory (resumed when it holds this sweep)")
-    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: the packaged tables)")
+    s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: packaged tables)")
     s.add_argument("--coordinator", default=None,
                    help="multi-process run: coordinator HOST:PORT for jax.distributed (with --num-processes, "
                         "--process-id); every process runs the same command")
