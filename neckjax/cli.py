@@ -258,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "DIR/<name>/trajectory.csv and DIR/runs.csv). Nothing is written unless "
                                    "every run succeeded.")
     what = s.add_mutually_exclusive_group(required=True)
-    what.add_argument("scenario", type=Path, nargs="?", default=None,
+    what.add_argument("scenario", type=Path, nargs="?", default=None, metavar="SCENARIO",
                       help="SCENARIO.json (format: README, 'Scenarios')")
     what.add_argument("--example", choices=example_names(), default=None, metavar="NAME",
                       help="run a packaged example scenario instead: " + ", ".join(example_names()))
