@@ -60,8 +60,14 @@ def _enable_compilation_cache():
 
 def _cmd_import_osim(args) -> int:
     from .osim import import_osim
+    from .outputs import claim_dir
 
-    tables = import_osim(args.osim, args.out, table_s1=args.table_s1)
+    od = claim_dir(args.out, "import-osim", args.force)
+    try:
+        tables = import_osim(args.osim, od.staging(), table_s1=args.table_s1)
+        od.commit()
+    finally:
+        od.discard()
     n = {k: len(v) for k, v in tables.items()}
     print(f"wrote {args.out}: {n['bodies']} bodies, {n['joints']} joints, {n['coordinates']} coordinates, "
           f"{n['muscles']} muscles ({n['muscle_path_points']} path points), {n['bushings']} bushings")
@@ -73,7 +79,9 @@ def _cmd_pose_analysis(args) -> int:
     from .analysis import pose_analysis
     from .io import read_poses, write_csv_atomic
     from .model import load_model
+    from .outputs import claim_file
 
+    claim_file(args.out, args.force)
     model = load_model(args.params)
     q, u = read_poses(args.poses, model.topology.coordinate_names)
     table = pose_analysis(model, q, u)
@@ -93,32 +101,36 @@ def trajectory_table(names, ts, q, u):
     return pd.DataFrame(data)
 
 
-def run_scenarios(model, specs, where, log=print):
-    """Validate and run scenario dicts, batched by static options; returns [(name, table, steps)].
+def run_scenarios(model, specs, where, log=print, ranges=None):
+    """Validate and run scenario dicts, batched by static options; returns [(name, table, steps, warning)].
 
-    Raises CommandError naming the run when any run fails (nothing is returned then).
+    ``ranges``: (n_dof, 2) coordinate ranges (:func:`neckjax.io.coordinate_ranges`); a run whose
+    coordinates leave them gets a warning ('' otherwise). Raises CommandError naming the run when
+    any run fails (nothing is returned then).
     """
     import time
 
     import jax
     import numpy as np
 
-    from .io import build_scenario
+    from .io import build_scenario, check_memory, range_warning, run_bytes, scenario_names
     from .model import scale_model
     from .simulate import simulate_batch, stack
 
+    names = scenario_names(specs, where)
     built = []
     for i, spec in enumerate(specs):
         w = f"{where}[{i}]" if len(specs) > 1 else where
         sc, opt, scale = build_scenario(model, spec, w)
-        built.append((spec.get("name", f"run{i:03d}"), sc, opt, scale_model(model, scale)))
-    names = [b[0] for b in built]
-    if len(set(names)) != len(names):
-        raise CommandError(f"{where}: scenario names must be unique")
+        built.append((names[i], sc, opt, scale_model(model, scale)))
     groups = {}
     for k, (_, sc, opt, _) in enumerate(built):
         key = (opt, jax.tree.map(lambda x: x.shape, sc))
         groups.setdefault(key, []).append(k)
+    for (opt, _), idx in groups.items():  # every group's memory, before anything is compiled
+        sc = built[idx[0]][1]
+        check_memory(run_bytes(model.topology, opt, int(sc.ts.shape[-1]), len(idx), sc.q0.dtype.itemsize),
+                     f"{where}: {len(idx)} run(s) of {int(sc.ts.shape[-1])} output samples")
     out = [None] * len(built)
     for (opt, _), idx in groups.items():
         t0 = time.perf_counter()
@@ -139,7 +151,10 @@ def run_scenarios(model, specs, where, log=print):
                 from .torso import torso_table
 
                 table = torso_table(table, traj.torso[j])
-            out[k] = (names[k], table, int(traj.num_steps[j]))
+            warning = range_warning(np.asarray(traj.q[j]), model.topology.coordinate_names, ranges)
+            if warning:  # (also with --quiet: a result to read with care)
+                print(f"warning: run {names[k]!r}: {warning}", file=sys.stderr)
+            out[k] = (names[k], table, int(traj.num_steps[j]), warning)
     return out
 
 
@@ -147,10 +162,14 @@ def _cmd_simulate(args) -> int:
     _enable_x64(args.precision)
     import pandas as pd
 
-    from .io import read_scenarios, write_csv_atomic
+    from .io import read_scenarios, scenario_names, write_csv_atomic
     from .model import load_model
+    from .outputs import claim_dir
 
     specs, is_list = read_scenarios(args.scenario)
+    names = scenario_names(specs, str(args.scenario)) if is_list else []
+    od = claim_dir(args.out, "simulate", args.force,
+                   names=[f"{n}/trajectory.csv" for n in names] + ["runs.csv"] if is_list else ["trajectory.csv"])
     model = load_model(args.params)
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     if args.variant == "mortensen6":  # the .osim's 6-DOF coupled model (neckjax.coupled)
@@ -158,16 +177,27 @@ def _cmd_simulate(args) -> int:
 
         results = run_coupled_scenarios(args.params, specs, str(args.scenario), log=log)
     else:
-        results = run_scenarios(model, specs, str(args.scenario), log=log)
+        from .io import coordinate_ranges
+
+        results = run_scenarios(model, specs, str(args.scenario), log=log,
+                                ranges=coordinate_ranges(args.params, model.topology.coordinate_names))
     out = Path(args.out)
+    try:
+        tmp = od.staging()
+        if not is_list:
+            write_csv_atomic(results[0][1], tmp / "trajectory.csv")
+        else:
+            for r in results:
+                write_csv_atomic(r[1], tmp / r[0] / "trajectory.csv")
+            write_csv_atomic(pd.DataFrame({"name": [r[0] for r in results], "solver_steps": [r[2] for r in results],
+                                           "warning": [r[3] if len(r) > 3 else "" for r in results]}),
+                             tmp / "runs.csv")
+        od.commit()
+    finally:
+        od.discard()
     if not is_list:
-        write_csv_atomic(results[0][1], out / "trajectory.csv")
         print(f"wrote {out / 'trajectory.csv'} ({results[0][2]} solver steps)")
         return 0
-    for name, table, _ in results:
-        write_csv_atomic(table, out / name / "trajectory.csv")
-    write_csv_atomic(pd.DataFrame({"name": [r[0] for r in results], "solver_steps": [r[2] for r in results]}),
-                     out / "runs.csv")
     print(f"wrote {len(results)} trajectories under {out}/<name>/trajectory.csv and {out / 'runs.csv'}")
     return 0
 
@@ -200,8 +230,12 @@ def _cmd_study(args) -> int:
     from .simulate import Options
     from .study import run_study, write_study
 
+    from .outputs import claim_dir
+    from .study import STUDY_FILES
+
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    od = claim_dir(args.out, "study", args.force, names=STUDY_FILES)  # before anything is computed
     cohort = read_cohort(args.cohort or default_cohort_dir())  # validates everything before simulating
     if cohort.metadata.get("synthetic"):
         log(f"cohort {cohort.metadata.get('name')!r} is SYNTHETIC (generated, not measured); reports say so")
@@ -216,13 +250,15 @@ def _cmd_study(args) -> int:
                             moment_arms=args.moment_arms)
     except RuntimeError as e:
         raise CommandError(f"{e}; nothing written") from None
-    write_study(results, cohort, args.out, log=log)
+    write_study(results, cohort, od, log=log)
     print(f"study of {len(cohort.subjects)} subjects ({len(results['runs'])} runs) written to {args.out} "
           f"in {time.perf_counter() - t0:.0f} s")
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .outputs import add_force_argument
+
     p = argparse.ArgumentParser(prog="python -m neckjax", description="neckjax: differentiable head-neck simulator")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -232,6 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, required=True, help="output directory for the tables")
     s.add_argument("--table-s1", type=Path, default=None,
                    help="Table S1 masses and inertias (default: params/table_s1.csv)")
+    add_force_argument(s)
     s.set_defaults(func=_cmd_import_osim)
 
     s = sub.add_parser("pose-analysis", help="muscle and ligament lengths, speeds and moment arms for many poses",
@@ -240,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "<coordinate>_speed (rad/s); missing ones are 0.")
     s.add_argument("poses", type=Path, help="POSES.csv")
     s.add_argument("--out", type=Path, required=True, help="output CSV")
+    s.add_argument("--force", action="store_true", help="replace an existing output CSV")
     s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.set_defaults(func=_cmd_pose_analysis)
@@ -255,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress messages")
     s.add_argument("--variant", choices=("kuo20", "mortensen6"), default="kuo20",
                    help="the paper's 20-DOF model (default) or the .osim's 6-DOF coupled model (README)")
+    add_force_argument(s)
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("study", help="the paper's study: 40 mild + 20 football impacts, impulses, figures",
@@ -262,7 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "20 football impacts of a cohort in vmapped groups over the local devices, moment and angular-impulse "
                                    "analysis, tables and figures (README: 'The study').")
     s.add_argument("--cohort", type=Path, default=None, help="cohort directory (default: the embedded, synthetic one)")
-    s.add_argument("--out", type=Path, required=True, help="output directory (replaced as a whole)")
+    s.add_argument("--out", type=Path, required=True,
+                   help="output directory (a previous study's files are replaced, nothing else)")
     s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
     s.add_argument("--muscles", choices=("rigid", "compliant"), default="rigid")
     s.add_argument("--log-base", choices=("e", "10"), default="e", help="base of the ligament rate law's log")
@@ -277,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "or along the simulated motion (README: 'Moment arms')")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true")
+    add_force_argument(s)
     s.set_defaults(func=_cmd_study)
 
     for name in COMMAND_MODULES:

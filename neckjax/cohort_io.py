@@ -35,6 +35,8 @@ SIDES = ("L", "R")
 
 SUBJECT_SCHEMA = {"subject": "str", "sex": "str", "mass_kg": "pos", "neck_length_m": "pos",
                   "strength_flexion_N": "pos", "strength_lateral_N": "pos"}
+# further columns subjects.csv may have (informational, but dominant_side), any other is refused
+SUBJECT_OPTIONAL = ("dominant_side", "stature_m", "strength_flexion_Nm", "strength_lateral_Nm")
 FORCE_SCHEMA = {"time_s": "float", "force_N": "nonneg"}
 KINEMATICS_SCHEMA = {"time_s": "float", "angular_velocity_rad_s": "float",
                      "angular_acceleration_rad_s2": "float", "linear_acceleration_m_s2": "float"}
@@ -52,7 +54,8 @@ class Cohort:
 
     Attributes:
         subjects: one row per subject, columns of ``SUBJECT_SCHEMA`` in SI (kg, m, N) plus
-            ``dominant_side`` ("L"/"R", default "R") and any extra columns of the file.
+            ``dominant_side`` ("L"/"R", default "R") and the informational columns of
+            ``SUBJECT_OPTIONAL`` the file has.
         forces: ``(subject, condition) -> array (n_samples, 2)``: column 0 time (s, 0 at the
             rig's 50 N trigger), column 1 force magnitude (N, >= 0) through the head mass centre.
         kinematics: ``(subject, condition) -> array (n_samples, 4)``: time (s), planar angular
@@ -105,7 +108,7 @@ def _read_metadata(path: Path) -> dict:
 def _read_subjects(path: Path) -> pd.DataFrame:
     if not path.is_file():
         raise ValueError(f"{path}: missing (a cohort needs subjects.csv)")
-    df = read_table(path, SUBJECT_SCHEMA)
+    df = read_table(path, SUBJECT_SCHEMA, optional=SUBJECT_OPTIONAL)
     bad = ~df["sex"].isin(SEXES)
     if bad.any():
         i = int(np.argmax(bad.values))

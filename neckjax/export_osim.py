@@ -331,9 +331,11 @@ def osim_text(om, note: str = RATE_NOTE) -> str:
 
 
 def export_osim(model, out, osim_path=None, muscles: str = "rigid", bushings: bool = False,
-                meshes: bool = True, ligament_rate: bool = False, log_base: float = math.e) -> dict:
+                meshes: bool = True, ligament_rate: bool = False, log_base: float = math.e,
+                force: bool = False) -> dict:
     """Write ``model`` as an OpenSim model file ``out`` (and its meshes to ``out``'s ``Geometry/``).
 
+    A mesh file already in ``Geometry/`` with other content is not replaced unless ``force``.
     Returns a summary dict (counts, mesh files copied). Nothing is written when building fails.
     """
     from . import twin
@@ -360,6 +362,13 @@ def export_osim(model, out, osim_path=None, muscles: str = "rigid", bushings: bo
             else:
                 raise FileNotFoundError(f"mesh file {name!r} of {src} not found (use --no-meshes to leave meshes out)")
         geo = out.parent / "Geometry"
+        if geo.exists() and not geo.is_dir():
+            raise ValueError(f"{geo}: a file where the meshes' folder goes (use --no-meshes)")
+        for name, cand in found.items():  # checked before any is copied
+            dst = geo / name
+            if not force and dst.exists() and not (dst.is_file() and dst.read_bytes() == cand.read_bytes()):
+                raise ValueError(f"{dst}: exists with other content; nothing written (--force replaces it, "
+                                 "--no-meshes leaves meshes out)")
         for name, cand in found.items():
             dst = geo / name
             if not (dst.is_file() and dst.read_bytes() == cand.read_bytes()):
@@ -398,8 +407,9 @@ def _cmd_export_osim(args) -> int:
     from .io import _number
     from .model import load_model, scale_mask, scale_model
 
-    if Path(args.out).suffix != ".osim":
-        raise ValueError(f"{args.out}: the output file must end in .osim")
+    from .outputs import claim_file
+
+    claim_file(args.out, args.force, suffix=".osim")  # before anything is built
     scale = parse_scale(args.scale)
     model = load_model(args.params)
     for key, v in scale.items():
@@ -425,7 +435,7 @@ def _cmd_export_osim(args) -> int:
         model = subject_model(model, float(r["mass_kg"]), float(r["neck_length_m"]), str(r["sex"]))
     model = scale_model(model, {k: float(v) for k, v in scale.items()})
     info = export_osim(model, args.out, osim_path=args.osim, muscles=args.muscles, bushings=args.bushings,
-                       meshes=not args.no_meshes, ligament_rate=args.ligament_rate)
+                       meshes=not args.no_meshes, ligament_rate=args.ligament_rate, force=args.force)
     lig = ("ExpressionBasedPointToPointForce ligaments (rate-dependent, eq. 1-4)" if args.ligament_rate else
            "Ligament (quasi-static: OpenSim's Ligament has no rate dependence; --ligament-rate for eq. 1-4)")
     print(f"wrote {args.out}: {info['coordinates']} coordinates, {info['muscles']} DeGrooteFregly2016Muscle, "
@@ -458,4 +468,6 @@ def add_parser(subparsers) -> None:
                    help="ligaments with the rate-dependent law (eq. 1-4, natural logarithm) as "
                         "ExpressionBasedPointToPointForce elements instead of quasi-static Ligament forces")
     s.add_argument("--osim", type=Path, default=None, help="source .osim (default: the Mortensen 2018 model)")
+    s.add_argument("--force", action="store_true",
+                   help="replace an existing FILE.osim (and mesh files of other content in Geometry/)")
     s.set_defaults(func=_cmd_export_osim)

@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -55,6 +53,12 @@ class FitSettings:
             raise ValueError(f"bounds must satisfy 0 < lower < 1 < upper, got {self.lower}, {self.upper}")
         if self.steps < 1 or self.starts < 1:
             raise ValueError("steps and starts must be at least 1")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning rate must be a positive number, got {self.learning_rate:g}")
+        for name in ("gtol", "ftol"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a non-negative number, got {v:g}")
 
 
 # --- the problem: loss of the log factors --------------------------------------------------------
@@ -292,39 +296,42 @@ def start_points(n_keys: int, settings: FitSettings):
     return [z_of(p, settings) for p in pts]
 
 
+CHECKPOINT_FILE = "state.npz"  # the one file of a step's checkpoint: optimizer state, progress, history
+
+
 def _save_checkpoint(ckdir: Path, ck: dict, history: list[dict]):
+    """One file, written atomically: the optimizer state, the iterate, the progress and the history
+    (a kill at any moment leaves the previous step's checkpoint or this one, never a mix)."""
+    import io as _io
+
     import jax
     import numpy as np
-    import pandas as pd
 
-    from .io import write_csv_atomic, write_text_atomic
+    from .io import write_bytes_atomic
 
     leaves = jax.tree.leaves(ck["state"])
     arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)}
     arrays.update(z=np.asarray(ck["z"]), best_z=np.asarray(ck["best_z"]))
-    ckdir.mkdir(parents=True, exist_ok=True)
-    tmp = ckdir / ".state.npz.tmp"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, ckdir / "state.npz")
-    write_text_atomic(json.dumps({k: ck[k] for k in ("start", "step", "best_loss", "best_start", "done",
-                                                     "elapsed_s")}, indent=1), ckdir / "progress.json")
-    write_csv_atomic(pd.DataFrame(history), ckdir / "history.csv")
+    progress = {k: ck[k] for k in ("start", "step", "best_loss", "best_start", "done", "elapsed_s")}
+    arrays["progress_json"] = np.frombuffer(json.dumps(progress).encode(), dtype=np.uint8)
+    arrays["history_json"] = np.frombuffer(json.dumps(history).encode(), dtype=np.uint8)
+    buf = _io.BytesIO()
+    np.savez(buf, **arrays)
+    write_bytes_atomic(buf.getvalue(), ckdir / CHECKPOINT_FILE)
 
 
 def _load_checkpoint(ckdir: Path, state_template):
     import jax
     import jax.numpy as jnp
     import numpy as np
-    import pandas as pd
 
-    prog = json.loads((ckdir / "progress.json").read_text())
-    with np.load(ckdir / "state.npz") as d:
+    with np.load(ckdir / CHECKPOINT_FILE) as d:
         leaves, treedef = jax.tree.flatten(state_template)
         state = jax.tree.unflatten(treedef, [jnp.asarray(d[f"leaf{i}"], dtype=leaf.dtype)
                                              for i, leaf in enumerate(leaves)])
         z, best_z = np.array(d["z"]), np.array(d["best_z"])
-    hist = pd.read_csv(ckdir / "history.csv").to_dict("records") if (ckdir / "history.csv").is_file() else []
+        prog = json.loads(d["progress_json"].tobytes().decode())
+        hist = json.loads(d["history_json"].tobytes().decode())
     return dict(prog, state=state, z=z, best_z=best_z), hist
 
 
@@ -343,7 +350,7 @@ def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None,
     dtype = problem.base.ligaments.area.dtype
     history: list[dict] = []
     ck = None
-    if resume and ckdir is not None and (ckdir / "progress.json").is_file():
+    if resume and ckdir is not None and (ckdir / CHECKPOINT_FILE).is_file():
         ck, history = _load_checkpoint(ckdir, init(jnp.asarray(starts[0], dtype)))
         log(f"resuming at start {ck['start'] + 1}, step {ck['step']} ({len(history)} steps done)")
     if ck is None:
@@ -393,18 +400,23 @@ def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None,
 
 # --- outputs ---------------------------------------------------------------------------------------
 
-def _sha256(path: Path) -> str | dict:
-    path = Path(path)
-    if path.is_file():
-        return hashlib.sha256(path.read_bytes()).hexdigest()
-    if path.is_dir():
-        h = hashlib.sha256()
-        for f in sorted(path.rglob("*")):
-            if f.is_file():
-                h.update(str(f.relative_to(path)).encode())
-                h.update(f.read_bytes())
-        return h.hexdigest()
-    return "missing"
+def _sha256(path: Path) -> str:
+    from .io import sha256_path
+
+    return sha256_path(path)
+
+
+def fit_inputs(problem: Problem, params=None) -> dict:
+    """What a resumed fit must find unchanged: every input file's hash, the parameter tables'
+    (``--params``, default the package's) and neckjax's version."""
+    from . import __version__
+    from .io import PARAMS_DIR
+
+    inputs = {k: {"path": str(v), "sha256": _sha256(Path(v))} for k, v in problem.inputs.items()}
+    pdir = Path(params) if params else PARAMS_DIR
+    inputs["params"] = {"path": str(params) if params else "(default parameter tables)", "sha256": _sha256(pdir)}
+    inputs["neckjax"] = {"path": "neckjax version", "sha256": __version__}
+    return inputs
 
 
 def _display_path(p) -> str:
@@ -630,6 +642,9 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--note", default="", help="a line on the data for the report (e.g. that they are synthetic)")
     s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
     s.add_argument("--quiet", action="store_true")
+    from .outputs import add_force_argument
+
+    add_force_argument(s)
 
 
 def _guess_kind(target: Path) -> str:
@@ -655,28 +670,52 @@ def run(args) -> int:
     _enable_x64("float64")
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     argv = list(getattr(args, "argv", []))
+    from .outputs import claim_dir
+
+    force = bool(getattr(args, "force", False))
     if args.resume is not None:
         out = Path(args.resume)
+        if not out.is_dir():
+            raise CommandError(f"{out}: no interrupted fit to resume (no such directory)")
+        od = claim_dir(out, "fit", force)
         cfg_path = out / CHECKPOINT / "config.json"
-        if not cfg_path.is_file():
-            raise CommandError(f"{out}: no interrupted fit to resume (no {CHECKPOINT}/config.json)")
+        if not od.resumable or not cfg_path.is_file() or not (out / CHECKPOINT / CHECKPOINT_FILE).is_file():
+            raise CommandError(f"{out}: no interrupted fit to resume (no {CHECKPOINT}/config.json and "
+                               f"{CHECKPOINT}/{CHECKPOINT_FILE} of a fit)")
         cfg = json.loads(cfg_path.read_text())
-        for name, rec in cfg["inputs"].items():
-            if _sha256(Path(rec["path"])) != rec["sha256"]:
-                raise CommandError(f"{rec['path']}: the {name} changed since the fit started; start a new fit")
         a = cfg["args"]
+        for name, rec in cfg["inputs"].items():
+            if name == "neckjax":
+                from . import __version__
+
+                if rec["sha256"] != __version__:
+                    raise CommandError(f"{out}: the fit started with neckjax {rec['sha256']}, this is "
+                                       f"{__version__}; start a new fit")
+                continue
+            path = Path(rec["path"]) if name != "params" else (Path(a["params"]) if a["params"] else None)
+            if name == "params":
+                from .io import PARAMS_DIR
+
+                path = path or PARAMS_DIR
+            if _sha256(path) != rec["sha256"]:
+                raise CommandError(f"{rec['path']}: the {name} changed since the fit started; start a new fit")
+        if "params" not in cfg["inputs"]:
+            raise CommandError(f"{out}: the checkpoint has no fingerprint of the parameter tables (an older "
+                               "neckjax); start a new fit")
         problem = build_problem(a["kind"], a["target"], a["keys"], a["scenario"], a["params"],
                                 a["include_excluded"], log, a["ratio_column"])
         settings = FitSettings(**cfg["settings"])
         note, argv = a["note"], cfg["argv"]
+        od.open_in_place()
     else:
         if args.target is None or args.keys is None or args.out is None:
             raise CommandError("--target, --fit and --out are required (or --resume DIR)")
         out = Path(args.out)
-        if (out / "fitted.json").exists():
-            raise CommandError(f"{out}: holds a finished fit (fitted.json); choose another --out")
-        if (out / CHECKPOINT).exists():
-            raise CommandError(f"{out}: holds an unfinished fit; continue it with --resume {out}")
+        od = claim_dir(out, "fit", force)  # before anything is computed
+        if od.resumable and not force and (out / "fitted.json").exists():
+            raise CommandError(f"{out}: holds a finished fit (fitted.json); choose another --out (or --force)")
+        if od.resumable and not force and (out / CHECKPOINT).exists():
+            raise CommandError(f"{out}: holds an unfinished fit; continue it with --resume {out} (or --force)")
         kind = args.target_kind or _guess_kind(args.target)
         settings = FitSettings(optimizer=args.optimizer, steps=args.steps, starts=args.starts,
                                lower=args.bounds[0], upper=args.bounds[1], learning_rate=args.learning_rate,
@@ -696,10 +735,14 @@ def run(args) -> int:
                         "include_excluded": args.include_excluded, "note": note,
                         "ratio_column": args.ratio_column},
                "settings": dataclasses.asdict(settings), "argv": argv,
-               "inputs": {k: {"path": v, "sha256": _sha256(Path(v))} for k, v in problem.inputs.items()}}
+               "inputs": fit_inputs(problem, args.params)}
         from .io import write_text_atomic
 
+        od.open_in_place()
+        if od.resumable:  # --force over a previous fit: its files go
+            od.start_afresh()
         write_text_atomic(json.dumps(cfg, indent=1), out / CHECKPOINT / "config.json")
+        od.record(f"{CHECKPOINT}/config.json", f"{CHECKPOINT}/{CHECKPOINT_FILE}")
     log(f"fitting {', '.join(problem.keys)} to {problem.describe}; loss at factors 1: "
         f"{problem.extra['initial_loss']:.4e}")
     try:
@@ -709,11 +752,12 @@ def run(args) -> int:
         print(f"interrupted; everything so far is in {out / CHECKPOINT}; continue with "
               f"python -m neckjax.fit --resume {out}", file=sys.stderr)
         return 130
-    write_results(out, problem, settings, fitted, loss, history, provenance(problem, settings, argv, cfg["args"]["params"]),
-                  note)
-    import shutil
-
-    shutil.rmtree(out / CHECKPOINT, ignore_errors=True)
+    try:  # the results in a temporary sibling, moved into place; the checkpoint's files go then
+        write_results(od.staging(), problem, settings, fitted, loss, history,
+                      provenance(problem, settings, argv, cfg["args"]["params"]), note)
+        od.commit()
+    finally:
+        od.discard()
     print(f"fitted {', '.join(f'{k}={v:.6g}' for k, v in fitted.items())} (loss {loss:.4e}); wrote {out}/fitted.json, "
           "history.csv, report.md, provenance.json")
     for k, v in fitted.items():

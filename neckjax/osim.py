@@ -345,8 +345,11 @@ def import_osim(path: str | Path, out: str | Path, table_s1: str | Path | None =
     bodies_osim = pd.DataFrame(rows_osim)
 
     # --- bodies (Table S1 masses and inertias, .osim mass centres) ----------------------------
-    s1_path = Path(table_s1) if table_s1 is not None else Path(__file__).resolve().parent.parent / "params" / "table_s1.csv"
-    s1 = pd.read_csv(s1_path, comment="#")
+    from .io import PARAMS_DIR, read_table
+
+    s1_path = Path(table_s1) if table_s1 is not None else PARAMS_DIR / "table_s1.csv"
+    s1 = read_table(s1_path, {"body": "str", "mass_kg": "nonneg", "I_AP_kgcm2": "nonneg", "I_LR_kgcm2": "nonneg",
+                              "I_SI_kgcm2": "nonneg"})
     missing = set(order) - set(s1["body"])
     if missing:
         raise ValueError(f"{s1_path}: no Table S1 row for bodies {sorted(missing)}")

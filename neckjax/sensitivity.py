@@ -237,17 +237,17 @@ def run(args) -> int:
     from .cli import CommandError, _enable_x64
 
     _enable_x64("float64")
-    import shutil
-    import tempfile
-
     from .cohort_io import default_cohort_dir, read_cohort
     from .io import write_csv_atomic, write_text_atomic
     from .model import load_model
+    from .outputs import claim_dir
     from .simulate import Options
     from .study import markdown_table
 
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    od = claim_dir(args.out, "sensitivity", args.force, names=("sensitivity.csv", "sensitivity_elements.csv",
+                                                                "report.md"))
     cohort = read_cohort(args.cohort or default_cohort_dir())
     synthetic = bool(cohort.metadata.get("synthetic"))
     base = load_model(args.params)
@@ -265,7 +265,7 @@ def run(args) -> int:
         raise CommandError("a run failed under differentiation (non-finite outputs); nothing written")
     el, grp = tables(st, y, jac)
     out = Path(args.out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent if out.parent.exists() else None))
+    tmp = od.staging()
     try:
         write_csv_atomic(el, tmp / "sensitivity_elements.csv")
         write_csv_atomic(grp, tmp / "sensitivity.csv")
@@ -289,12 +289,9 @@ def run(args) -> int:
             lines += [f"## {o}", "", markdown_table(top.rename("mean |d/d ln p| over runs").reset_index()), "",
                       f"![{o}]({fn})", ""]
         write_text_atomic("\n".join(lines), tmp / "report.md")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        od.commit()
+    finally:
+        od.discard()
     print(f"sensitivity of {len(OUTPUT_NAMES)} outputs x {len(st.runs)} runs to 232 parameters written to {out} "
           f"in {time.perf_counter() - t0:.0f} s")
     return 0
@@ -310,7 +307,11 @@ def add_parser(sub):
     s.add_argument("--muscles", choices=("rigid", "compliant"), default="rigid")
     s.add_argument("--law", choices=("smooth", "exact"), default="smooth",
                    help="ligament law: the smooth (C2) variant (default; derivatives are defined) or eq. 3-4 as written")
-    s.add_argument("--out", type=Path, required=True, help="output directory (replaced as a whole)")
+    s.add_argument("--out", type=Path, required=True,
+                   help="output directory (a previous sensitivity's files are replaced, nothing else)")
     s.add_argument("--params", type=Path, default=None, help="parameter tables directory (default: params/)")
     s.add_argument("--quiet", action="store_true")
+    from .outputs import add_force_argument
+
+    add_force_argument(s)
     s.set_defaults(func=run)

@@ -246,21 +246,27 @@ def _closure_sentence(moment_arms, closure) -> str:
     return f"{what}: median {d.median():.2g}, max {d.max():.2g}."
 
 
-def write_study(results: dict, cohort: Cohort, out, log=print):
-    """Write the study's tables, figures and report into ``out`` (all or nothing)."""
+# the files a study writes (study --out checks them before it computes)
+STUDY_FILES = ("impulses.csv", "group_impulses.csv", "closure.csv", "kinematics.csv", "summary.csv", "activations.csv",
+               "activation_residuals.csv", "metrics.csv", "fig1_impulses.png", "fig2_moments.png",
+               "fig3_football.png", "study.json", "report.md")
+
+
+def write_study(results: dict, cohort: Cohort, out, log=print, force: bool = False):
+    """Write the study's tables, figures and report into ``out`` (all or nothing): a directory
+    path or a claimed :class:`neckjax.outputs.OutputDir` (:func:`neckjax.outputs.claim_dir`, which
+    refuses a directory holding other files unless ``force``; nothing but a previous study's files
+    is ever replaced)."""
     import json
-    import os
-    import shutil
-    import tempfile
-    from pathlib import Path
 
     import pandas as pd
 
     from . import __version__, plots
+    from .outputs import OutputDir, claim_dir
 
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    od = out if isinstance(out, OutputDir) else claim_dir(out, "study", force, names=STUDY_FILES)
+    out = od.out
+    tmp = od.staging()
     try:
         synthetic = bool(cohort.metadata.get("synthetic", False))
         note = ("# SYNTHETIC COHORT: subjects and loads were generated (see the cohort's README), not measured\n"
@@ -319,10 +325,7 @@ def write_study(results: dict, cohort: Cohort, out, log=print):
                   _closure_sentence(results.get("moment_arms", "rigid"), closure), "",
                   "Figures: fig1_impulses.png, fig2_moments.png, fig3_football.png."]
         (tmp / "report.md").write_text("\n".join(lines) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        od.commit()
+    finally:
+        od.discard()
     log(f"wrote {out}/: impulses.csv, group_impulses.csv, summary.csv, kinematics.csv, activations.csv, figures, report.md")

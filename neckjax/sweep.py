@@ -90,6 +90,16 @@ def check_spec(spec: dict, where: str = "sweep spec") -> None:
         raise ValueError(f"{where}: impulses must be true or false")
 
 
+def _str_list(value, where: str) -> list[str]:
+    """A JSON list of strings (a string where a list is expected is an error, not its characters)."""
+    from pydantic import TypeAdapter, ValidationError
+
+    try:
+        return TypeAdapter(list[str]).validate_python(value, strict=True)
+    except ValidationError:
+        raise ValueError(f"{where} must be a list of strings, got {value!r}") from None
+
+
 def scale_points(spec_scale, where: str = "sweep spec") -> list[dict]:
     """The scale points of ``spec["scale"]``: ``{"grid": {key: [values]}}`` (every combination, the
     last key varying fastest), ``{"list": [{key: factor}, ...]}``, or absent (one point, no scaling)."""
@@ -200,8 +210,10 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
     if "scenarios" in spec:
         from .io import build_scenario
 
+        from .io import scenario_names
+
         runs, opts = [], None
-        names = []
+        names = scenario_names(spec["scenarios"], f"{where}: scenarios", prefix="scenario")
         for i, s in enumerate(spec["scenarios"]):
             sc, opt, scale0 = build_scenario(base, s, f"{where}: scenarios[{i}]")
             if opts is not None and opt != opts:
@@ -212,11 +224,8 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
                 raise ValueError(f"{where}: scenarios[{i}] has other output times (t_end, output_dt) than "
                                  "scenarios[0]")
             opts = opt
-            name = s.get("name", f"scenario{i:03d}")
-            names.append(name)
+            name = names[i]
             runs.append(BaseRun(subject="", condition=name, model=scale_model(base, scale0), scenario=sc))
-        if len(set(names)) != len(names):
-            raise ValueError(f"{where}: scenario names must be unique")
         for r, sc in zip(runs, _pad_loads([r.scenario for r in runs])):
             r.scenario = sc
         meta = {"source": "scenarios"}
@@ -228,8 +237,9 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
         if cdir not in (None, "default") and not isinstance(cdir, str):
             raise ValueError(f"{where}: cohort must be \"default\" or a directory")
         cohort = read_cohort(default_cohort_dir() if cdir in (None, "default") else cdir)
-        subjects = spec.get("subjects", list(cohort.subjects["subject"]))
-        conditions = spec.get("conditions", list(S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS))
+        subjects = _str_list(spec.get("subjects", list(cohort.subjects["subject"])), f"{where}: subjects")
+        conditions = _str_list(spec.get("conditions", list(S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS)),
+                               f"{where}: conditions")
         all_conds = S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS
         for c in conditions:
             if c not in all_conds:
@@ -247,6 +257,11 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
         for name, v in (("t_end", t_end), ("output_dt", dt)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ValueError(f"{where}: {name} must be a positive number, got {v!r}")
+        from .io import check_memory, run_bytes
+
+        n_out = int(round(float(t_end) / float(dt))) + 1
+        check_memory(run_bytes(base.topology, muscles, n_out, 1, 8),
+                     f"{where}: {n_out} output samples (t_end {float(t_end):g} s / output_dt {float(dt):g} s)")
         sub = cohort.subjects[cohort.subjects["subject"].isin(subjects)]
         from .cohort_io import Cohort
 
@@ -437,7 +452,9 @@ def summarise_one(model, scenario, traj, options, impulses: bool):
                        jnp.max(jnp.linalg.norm(smp["omega"], axis=-1)),
                        jnp.max(jnp.linalg.norm(smp["alpha"], axis=-1)),
                        jnp.max(jnp.linalg.norm(smp["acc"], axis=-1))])
-    out = {"peaks": peaks, "result": traj.result, "num_steps": traj.num_steps}
+    # the coordinates' extremes, checked against the model's ranges on the host (rows_of_chunk)
+    out = {"peaks": peaks, "result": traj.result, "num_steps": traj.num_steps,
+           "q_min": jnp.min(traj.q, axis=0), "q_max": jnp.max(traj.q, axis=0)}
     if impulses:
         out["samples"] = {k: smp[k] for k in IMPULSE_SAMPLE_KEYS}
     return out
@@ -745,9 +762,12 @@ def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | N
 
 # --- host-side rows -----------------------------------------------------------------------------
 
-def rows_of_chunk(plan: Plan, indices, out, impulses: bool):
-    """One dict per impact of a finished chunk (numpy)."""
+def rows_of_chunk(plan: Plan, indices, out, impulses: bool, ranges=None):
+    """One dict per impact of a finished chunk (numpy). ``ranges``: (n_dof, 2) coordinate ranges
+    (:func:`neckjax.io.coordinate_ranges`); the ``warning`` column says which coordinates of an
+    impact leave them ('' when none does)."""
     from .analysis import analyse_run
+    from .io import range_warning
 
     rows = []
     for j, i in enumerate(indices):
@@ -765,6 +785,9 @@ def rows_of_chunk(plan: Plan, indices, out, impulses: bool):
         row["solver_steps"] = int(out["num_steps"][j])
         for c, v in zip(PEAK_COLUMNS, peaks):
             row[c] = float(v) if ok else float("nan")
+        if ranges is not None and "q_min" in out:
+            q = np.stack([np.asarray(out["q_min"][j]), np.asarray(out["q_max"][j])])
+            row["warning"] = range_warning(q, plan.base_model.topology.coordinate_names, ranges) if ok else ""
         if impulses and br.run is not None:
             shares = {(ph, c): float("nan") for ph in SHARE_PHASES for c in SHARE_CONTRIBUTORS}
             if ok:
@@ -840,12 +863,63 @@ def start_prefetch(spec: dict, devices):
     return Prefetch(f"sweep|{spec_hash(spec)}|{[d.id for d in devices]}", devices)
 
 
-def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, devices=None, prefetch=None) -> dict:
+def sweep_inputs(base, spec: dict) -> dict:
+    """Fingerprints of everything besides the spec that shapes a row: neckjax's version, the base
+    model (its arrays and structure: the parameter tables, ``--params``) and, for a cohort sweep,
+    every file of the cohort directory. A resumed sweep must find the same."""
+    import jax
+
+    from . import __version__
+    from .io import sha256_path
+
+    h = hashlib.sha256()
+    leaves, treedef = jax.tree.flatten(base)
+    h.update(str(treedef).encode())
+    for x in leaves:
+        a = np.asarray(x)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    out = {"neckjax": __version__, "model": h.hexdigest()}
+    if "cohort" in spec:
+        from .cohort_io import default_cohort_dir
+
+        cdir = spec["cohort"]
+        root = default_cohort_dir() if cdir in (None, "default") else Path(str(cdir))
+        out["cohort"] = sha256_path(root)
+    return out
+
+
+INPUT_WORDS = {"neckjax": "the neckjax version", "model": "the base model (parameter tables, --params)",
+               "cohort": "the cohort's files"}
+
+
+def _resume_mismatch(meta: dict, h: str, inputs: dict) -> str:
+    """Why a sweep recorded as ``meta`` cannot be resumed with spec hash ``h`` and ``inputs`` ('' if it can)."""
+    if meta.get("spec_hash") != h:
+        return f"holds a different sweep (spec hash {meta.get('spec_hash')}, this spec {h})"
+    old = meta.get("inputs")
+    if not isinstance(old, dict):
+        return "holds a sweep without input fingerprints (made by an older neckjax)"
+    changed = [k for k in sorted(set(old) | set(inputs)) if old.get(k) != inputs.get(k)]
+    if changed:
+        return ("holds this sweep, but " + " and ".join(INPUT_WORDS.get(k, k) for k in changed)
+                + " changed since it started (its rows would mix old and new inputs)")
+    return ""
+
+
+def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, devices=None, prefetch=None,
+              force: bool = False, params=None) -> dict:
     """Run (or resume) a sweep into ``out``; returns a summary dict.
+
+    ``out`` is claimed first (:func:`neckjax.outputs.claim_dir`): a directory holding other files
+    is refused unless ``force``; a previous sweep is resumed when its spec and inputs
+    (:func:`sweep_inputs`) are the same, else refused (``force``: its files are replaced).
 
     ``max_chunks``: stop after computing this many chunks (for tests; the sweep is resumable).
     ``devices``: the devices to shard over (default: all devices of all processes).
     ``prefetch``: a :func:`start_prefetch` of this spec on these devices, started earlier.
+    ``params``: the parameter tables ``base`` was loaded from (default: the package's), for the
+    coordinate ranges an impact is checked against (the ``warning`` column).
     In a multi-process run (``jax.distributed``) every process calls this with the same spec;
     process 0 alone reads and writes ``out``.
     """
@@ -854,9 +928,14 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
 
     from .io import write_text_atomic
 
+    from .outputs import claim_dir
+
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     out = Path(out)
     writer = jax.process_index() == 0
+    od = claim_dir(out, "sweep", force) if writer else None  # before anything is built
+    if od is not None:
+        out = od.out
     t_start = time.perf_counter()
     dtype = jnp.float32 if spec.get("precision", "float64") == "float32" else jnp.float64
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
@@ -876,11 +955,27 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         lanes = AUTO_LANES.get(mesh.devices.flat[0].platform, AUTO_LANES["cpu"])
     auto = spec.get("chunk", "auto") == "auto"
     resumed = False
-    if writer and meta_path.is_file():
-        meta = json.loads(meta_path.read_text())
-        if meta.get("spec_hash") != h:
-            raise ValueError(f"{out}: holds a different sweep (spec hash {meta.get('spec_hash')}, this spec {h}); "
-                             "choose another --out")
+    inputs = sweep_inputs(base, spec)
+    from .io import coordinate_ranges
+
+    ranges = coordinate_ranges(params, base.topology.coordinate_names)
+    meta = None
+    if writer:
+        if od.resumable and meta_path.is_file():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except ValueError:
+                meta = {}
+            why = _resume_mismatch(meta, h, inputs) if isinstance(meta, dict) else "holds an unreadable sweep.json"
+            if why and not force:
+                raise ValueError(f"{out}: {why}; choose another --out, or pass --force to start it afresh")
+            if why:
+                od.start_afresh()
+                meta = None
+        od.open_in_place()
+        if meta is None and od.resumable:  # a sweep's files without its sweep.json: nothing to resume
+            od.start_afresh()
+    if meta is not None:
         chunk, lanes, resumed = int(meta["chunk"]), int(meta["lanes"]), True
     elif auto:  # as many impacts per device as memory and MAX_AUTO_CHUNK allow, no more than the sweep needs
         budget, _ = memory_budget_bytes()
@@ -897,6 +992,11 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         resumed = bool(resumed)
     if chunk % n_dev:
         raise ValueError(f"chunk ({chunk}) must be a multiple of the number of devices ({n_dev})")
+    from .io import check_memory
+
+    n_out = int(plan.runs[0].scenario.ts.shape[-1])
+    check_memory(int(_guess_bytes_per_impact(plan, dtype, impulses) * chunk),  # before compiling
+                 f"sweep: a chunk of {chunk} impact(s) of {n_out} output samples")
     t0 = time.perf_counter()
     compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes, prefetch)
     budget, budget_src = memory_budget_bytes()
@@ -907,10 +1007,12 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
     t_compile = time.perf_counter() - t0
     n_chunks = math.ceil(n / chunk)
     if writer and not resumed:
-        write_text_atomic(json.dumps({"spec_hash": h, "spec": spec, "chunk": chunk, "lanes": lanes, "n_impacts": n,
-                                      "n_chunks": n_chunks, "devices": n_dev, "processes": jax.process_count(),
-                                      "precision": str(np.dtype(dtype)), "options": _options_dict(plan.options),
-                                      "plan": plan.meta}, indent=1) + "\n", meta_path)
+        write_text_atomic(json.dumps({"spec_hash": h, "spec": spec, "inputs": inputs, "chunk": chunk, "lanes": lanes,
+                                      "n_impacts": n, "n_chunks": n_chunks, "devices": n_dev,
+                                      "processes": jax.process_count(), "precision": str(np.dtype(dtype)),
+                                      "options": _options_dict(plan.options), "plan": plan.meta}, indent=1) + "\n",
+                          meta_path)
+        od.record("sweep.json")
     done = _done_chunks(out, n_chunks, chunk, n) if writer else np.zeros(n_chunks, dtype=bool)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -962,9 +1064,10 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
 
             from .io import write_csv_atomic
 
-            rows = rows_of_chunk(plan, real, res, impulses)
+            rows = rows_of_chunk(plan, real, res, impulses, ranges)
             write_csv_atomic(pd.DataFrame(rows), _chunk_path(out, k))
             _rebuild_table(out, n_chunks)
+            od.record(str(_chunk_path(out, k).relative_to(out)), "results.csv")
         wall = time.perf_counter() - tc
         computed += 1
         done_impacts += len(real)
@@ -983,6 +1086,7 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         _chunk_path(out, 0).parent.mkdir(parents=True, exist_ok=True)
     if writer and complete and not (out / "results.csv").is_file():
         _rebuild_table(out, n_chunks)
+        od.record("results.csv")
     if writer and timing:
         import pandas as pd
 
@@ -992,6 +1096,7 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         prev = pd.read_csv(tpath) if tpath.is_file() else None
         df = pd.DataFrame(timing)
         write_csv_atomic(pd.concat([prev, df], ignore_index=True) if prev is not None else df, tpath)
+        od.record("timing.csv")
     return {"n_impacts": n, "chunk": chunk, "lanes": lanes, "n_chunks": n_chunks, "devices": n_dev, "complete": complete,
             "computed_chunks": computed, "compile_s": t_compile, "bytes_per_impact": per_impact,
             "wall_s": time.perf_counter() - t_start, "timing": timing}
@@ -1029,12 +1134,19 @@ def add_parser(subparsers) -> None:
     s.add_argument("--num-processes", type=int, default=None)
     s.add_argument("--process-id", type=int, default=None)
     s.add_argument("--quiet", action="store_true", help="no progress messages")
+    from .outputs import add_force_argument
+
+    add_force_argument(s)
     s.set_defaults(func=_cmd_sweep)
 
 
 def _cmd_sweep(args) -> int:
     spec = read_spec(args.spec)
     from .cli import CommandError, _enable_x64
+    from .outputs import claim_dir
+
+    if not args.coordinator:  # the output directory first (process 0 checks it again in run_sweep)
+        claim_dir(args.out, "sweep", args.force)
 
     _enable_x64("float64")  # float32 sweeps cast their own inputs
     import jax
@@ -1052,7 +1164,7 @@ def _cmd_sweep(args) -> int:
 
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     model = load_model(args.params)
-    res = run_sweep(model, spec, args.out, log=log, prefetch=prefetch)
+    res = run_sweep(model, spec, args.out, log=log, prefetch=prefetch, force=args.force, params=args.params)
     if jax.process_index() == 0:
         print(f"sweep of {res['n_impacts']} impacts ({res['n_chunks']} chunks of {res['chunk']}, {res['devices']} "
               f"device(s)) written to {args.out / 'results.csv'} in {res['wall_s']:.0f} s")

@@ -65,13 +65,21 @@ def _finite_numeric(df: pd.DataFrame, cols, path):
     return df
 
 
-def _read_csv(path: Path, required) -> pd.DataFrame:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        df = pd.read_csv(path, comment="#")
-    except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not a readable CSV table ({str(e).splitlines()[0]})") from None
+def _read_csv(path: Path, required, optional=()) -> pd.DataFrame:
+    """A target table (:func:`neckjax.io.read_csv_strings`: comments, ragged rows, unknown
+    columns), numeric columns as numbers and empty cells as NaN; ``optional=None`` lets any
+    further column through (its reader checks them)."""
+    from .io import COMMON_OPTIONAL, read_csv_strings
+
+    known = None if optional is None else [*required, *optional, *COMMON_OPTIONAL]
+    df = read_csv_strings(Path(path), known=known)
+    for c in df.columns:
+        raw = df[c].str.strip()
+        vals = pd.to_numeric(raw, errors="coerce")
+        if vals.notna().sum() == (raw != "").sum():
+            df[c] = vals.astype(float)
+        else:
+            df[c] = raw.where(raw != "", np.nan)
     missing = [c for c in required if c not in df.columns]
     if missing:
         raise ValueError(f"{path}: missing column(s) {missing}; has {list(df.columns)}")
@@ -164,7 +172,7 @@ def read_material_target(path: str | Path, model: Model, include_excluded: bool 
     elif "C3" in _columns(path):
         curves = _characteristic_curves(path, names)
     else:
-        df = _read_csv(path, ("specimen", "element", "displacement_mm", "force_N"))
+        df = _read_csv(path, ("specimen", "element", "displacement_mm", "force_N"), ("label",))
         _finite_numeric(df, ("displacement_mm", "force_N"), path)
         for spec, d in df.groupby("specimen", sort=False):
             curves.append((str(spec), str(d["element"].iloc[0]), d["displacement_mm"].to_numpy(),
@@ -220,7 +228,7 @@ def characteristic_curve(row, n: int = 60):
 
 
 def _characteristic_curves(path: Path, names):
-    df = _read_csv(path, MC2015_COLUMNS)
+    df = _read_csv(path, MC2015_COLUMNS, ("label",))
     _finite_numeric(df, MC2015_COLUMNS[1:], path)
     curves = []
     for i, row in df.iterrows():
@@ -269,7 +277,8 @@ class RateTarget:
 def read_rate_target(path: str | Path, model: Model, ratio_column: str = "ratio") -> RateTarget:
     """``ratio_column``: the column fitted (e.g. a quartile column); rows where it is empty are left out."""
     path = Path(path)
-    df = _read_csv(path, ("rate_mm_s", "reference_rate_mm_s", ratio_column))
+    df = _read_csv(path, ("rate_mm_s", "reference_rate_mm_s", ratio_column),
+                   ("ratio", "ratio_q1", "ratio_q3", "elements", "label"))
     if ratio_column != "ratio":
         df = df[df[ratio_column].notna()].reset_index(drop=True).assign(ratio=lambda d: d[ratio_column])
         if df.empty:
@@ -335,7 +344,7 @@ def fsu_elements(model: Model, unit: str) -> np.ndarray:
 
 def read_fsu_target(path: str | Path, model: Model) -> FSUTarget:
     path = Path(path)
-    df = _read_csv(path, ("unit", "coordinate", "rotation_deg", "moment_Nm"))
+    df = _read_csv(path, ("unit", "coordinate", "rotation_deg", "moment_Nm"), ("label",))
     _finite_numeric(df, ("rotation_deg", "moment_Nm"), path)
     t = model.topology
     joint_of = {}  # coordinate -> the joint it rotates (name of the moving body's joint)
@@ -409,7 +418,7 @@ class KinematicsTarget:
 
 def read_kinematics_table(path: Path, model: Model, t_end: float):
     """One measured trajectory: returns (times, values (n_t, n_cols), column names)."""
-    df = _read_csv(path, ("time",))
+    df = _read_csv(path, ("time",), None)  # coordinate columns, checked below
     coords = model.topology.coordinate_names
     cols = [c for c in df.columns if c != "time" and not c.endswith("_speed")]
     unknown = [c for c in cols if c not in coords]
