@@ -175,7 +175,7 @@ def _read_series(path: Path, schema: dict[str, str]) -> np.ndarray:
     if np.any(dt <= 0):
         j = int(np.argmax(dt <= 0))
         kind = "repeated" if dt[j] == 0 else "not increasing"
-        raise ValueError(f"{path} row {j + 2}: time_s {kind} ({a[j + 1, 0]!r} after {a[j, 0]!r}); "
+        raise ValueError(f"{path} row {j + 2}: time_s {kind} ({float(a[j + 1, 0]):g} after {float(a[j, 0]):g}); "
                          f"times must be sorted and strictly increasing")
     return a
 
@@ -214,7 +214,7 @@ def read_cohort(path: str | Path) -> Cohort:
         a = _read_series(f, FORCE_SCHEMA)
         if not (a[0, 0] < 0.0 < a[-1, 0]):
             raise ValueError(f"{f}: time_s must start before 0 (pre-trigger samples) and end after 0 "
-                             f"(time 0 is the 50 N trigger), got {a[0, 0]!r} .. {a[-1, 0]!r}")
+                             f"(time 0 is the 50 N trigger), got {float(a[0, 0]):g} .. {float(a[-1, 0]):g}")
         forces[key] = a
     kinematics = {key: _read_series(f, KINEMATICS_SCHEMA) for key, f in kin_files.items()}
     return Cohort(subjects=subjects, forces=forces, kinematics=kinematics, metadata=meta, path=root)

@@ -525,13 +525,36 @@ def _plain(x) -> str:
     return repr(x)
 
 
+UNBOUNDED = 1e3  # rad: an .osim range this wide is OpenSim's placeholder (99999.9), no range
+
+
 def coordinate_ranges(params_dir, names) -> np.ndarray:
-    """(len(names), 2): range_min, range_max (rad) of each coordinate in the params' coordinates.csv
-    (the .osim's coordinate ranges); a coordinate not in it: (-inf, inf)."""
+    """(len(names), 2): range_min, range_max (rad) of each coordinate, from the .osim's coordinates
+    (the params' coordinates.csv). A vertebral coordinate the .osim leaves unbounded but couples
+    to a head coordinate (couplers.csv) gets the coupler's image of that coordinate's range: its
+    share of the head's whole range of motion. Otherwise unbounded: (-inf, inf)."""
     d = Path(params_dir) if params_dir is not None else PARAMS_DIR
     df = read_table(d / "coordinates.csv", "coordinates")
     table = {c: (lo, hi) for c, lo, hi in zip(df["coordinate"], df["range_min"], df["range_max"])}
-    return np.array([table.get(n, (-np.inf, np.inf)) for n in names], dtype=float)
+    if (d / "couplers.csv").is_file():
+        cp = read_table(d / "couplers.csv", {"constraint": "str", "independent": "str", "dependent": "str",
+                                             "function": "str", "x": "float", "y": "float"})
+        for dep, g in cp.groupby("dependent", sort=False):
+            ind = g["independent"].iloc[0]
+            lo, hi = table.get(dep, (-np.inf, np.inf))
+            if dep in table and max(-lo, hi) < UNBOUNDED or ind not in table or len(g) < 2:
+                continue
+            x, y = g["x"].to_numpy(float), g["y"].to_numpy(float)
+            order = np.argsort(x)
+            ends = np.interp(np.array(table[ind]), x[order], y[order], left=np.nan, right=np.nan)
+            if len(g) == 2:  # a straight line: extrapolated exactly
+                slope = (y[order][1] - y[order][0]) / (x[order][1] - x[order][0])
+                ends = y[order][0] + slope * (np.array(table[ind]) - x[order][0])
+            if np.all(np.isfinite(ends)):
+                table[dep] = (float(ends.min()), float(ends.max()))
+    out = np.array([table.get(n, (-np.inf, np.inf)) for n in names], dtype=float)
+    out[np.abs(out) >= UNBOUNDED] = np.copysign(np.inf, out[np.abs(out) >= UNBOUNDED])
+    return out
 
 
 def range_warning(q, names, ranges) -> str:

@@ -229,10 +229,10 @@ def claim_file(path, force: bool = False, suffix: str | None = None) -> Path:
     """Check an output file before any computation; raises OutputError. An existing file is
     replaced only with ``force`` (the command writes that one file, atomically)."""
     path = Path(path)
-    if suffix is not None and path.suffix != suffix:
-        raise OutputError(f"{path}: the output file must end in {suffix}")
     if path.is_dir():
         raise OutputError(f"{path}: is a directory (--out names an output file)")
+    if suffix is not None and path.suffix != suffix:
+        raise OutputError(f"{path}: the output file must end in {suffix}")
     _check_parent(path)
     if path.exists() and not force:
         raise OutputError(f"{path}: exists; choose another --out, or pass --force to replace it")

@@ -944,17 +944,8 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
     mesh = device_mesh(devices)
     n_dev = mesh.devices.size
     h = spec_hash(spec)
-    # the program this spec ran last time loads in the background while the plan is built
-    prefetch = prefetch or start_prefetch(spec, list(mesh.devices.flat))
-    plan, _ = kept_plan(base, spec, log=log if writer else (lambda *a: None))
-    impulses = impulses and plan.meta.get("source") == "cohort"  # scenarios have no impact plane
-    n = plan.n_impacts
+    # a previous sweep in out: resumed only with the same spec and inputs (checked before anything is built)
     meta_path = out / "sweep.json"
-    lanes = spec.get("lanes", "auto")
-    if lanes == "auto":
-        lanes = AUTO_LANES.get(mesh.devices.flat[0].platform, AUTO_LANES["cpu"])
-    auto = spec.get("chunk", "auto") == "auto"
-    resumed = False
     inputs = sweep_inputs(base, spec)
     from .io import coordinate_ranges
 
@@ -975,6 +966,16 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         od.open_in_place()
         if meta is None and od.resumable:  # a sweep's files without its sweep.json: nothing to resume
             od.start_afresh()
+    # the program this spec ran last time loads in the background while the plan is built
+    prefetch = prefetch or start_prefetch(spec, list(mesh.devices.flat))
+    plan, _ = kept_plan(base, spec, log=log if writer else (lambda *a: None))
+    impulses = impulses and plan.meta.get("source") == "cohort"  # scenarios have no impact plane
+    n = plan.n_impacts
+    lanes = spec.get("lanes", "auto")
+    if lanes == "auto":
+        lanes = AUTO_LANES.get(mesh.devices.flat[0].platform, AUTO_LANES["cpu"])
+    auto = spec.get("chunk", "auto") == "auto"
+    resumed = False
     if meta is not None:
         chunk, lanes, resumed = int(meta["chunk"]), int(meta["lanes"]), True
     elif auto:  # as many impacts per device as memory and MAX_AUTO_CHUNK allow, no more than the sweep needs

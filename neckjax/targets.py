@@ -55,12 +55,13 @@ def ligament_joint(name: str) -> str:
 
 
 def _finite_numeric(df: pd.DataFrame, cols, path):
+    from .io import _plain
     for c in cols:
         v = pd.to_numeric(df[c], errors="coerce")
         bad = np.where(~np.isfinite(v.to_numpy(float)))[0]
         if len(bad):
             raise ValueError(f"{path}: row {int(bad[0]) + 1}: column {c!r} is not a finite number "
-                             f"({df[c].iloc[bad[0]]!r})")
+                             f"({_plain(df[c].iloc[bad[0]])})")
         df[c] = v.astype(float)
     return df
 
