@@ -14,7 +14,8 @@ from conftest import OSIM
 
 from neckjax import io
 from neckjax.cli import main
-from neckjax.outputs import MANIFEST, claim_dir
+
+MANIFEST = ".neckjax-manifest.json"  # neckjax.outputs.MANIFEST (imported where used: the tests also run on older code)
 
 USER_FILE = "thesis.txt"
 
@@ -171,6 +172,9 @@ def test_simulate_force_writes_beside_user_file_and_replaces_only_its_own(tmp_pa
 def test_output_dir_force_deletes_only_listed_files(tmp_path):
     """The shared helper: --force over another command's output deletes the files its manifest
     lists, never a file it does not list (even one named like an output)."""
+    from neckjax.outputs import MANIFEST as name, claim_dir
+
+    assert name == MANIFEST
     out = _user_dir(tmp_path / "d")
     (out / "old.csv").write_text("1\n")
     (out / MANIFEST).write_text(json.dumps({"command": "study", "files": ["old.csv", "../outside.txt"]}))
@@ -236,6 +240,7 @@ def test_resumed_sweep_refused_after_cohort_or_params_change(tmp_path, monkeypat
     anything is built; unchanged, it goes on (to the sentinel standing in for the compilation)."""
     import neckjax.sweep as W
     from neckjax.model import scale_model
+    from neckjax.outputs import claim_dir
 
     cohort = _small_cohort(tmp_path)
     spec = {"cohort": str(cohort), "subjects": ["SYN01"], "conditions": ["extension_relaxed"], "t_end": 0.01}
@@ -430,5 +435,5 @@ def test_string_where_list_expected(tmp_path, model):
     from neckjax.sweep import make_plan
 
     spec = {"cohort": str(_small_cohort(tmp_path)), "subjects": "SYN01"}
-    with pytest.raises(ValueError, match="subjects must be a list of strings, got 'S01'"):
+    with pytest.raises(ValueError, match="subjects must be a list of strings, got 'SYN01'"):
         make_plan(model, spec, log=lambda *a: None)
