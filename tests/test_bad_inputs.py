@@ -240,16 +240,15 @@ def test_resumed_sweep_refused_after_cohort_or_params_change(tmp_path, monkeypat
     anything is built; unchanged, it goes on (to the sentinel standing in for the compilation)."""
     import neckjax.sweep as W
     from neckjax.model import scale_model
-    from neckjax.outputs import claim_dir
 
     cohort = _small_cohort(tmp_path)
     spec = {"cohort": str(cohort), "subjects": ["SYN01"], "conditions": ["extension_relaxed"], "t_end": 0.01}
     out = tmp_path / "sweep"
-    od = claim_dir(out, "sweep")
-    od.open_in_place()
-    io.write_text_atomic(json.dumps({"spec_hash": W.spec_hash(spec), "spec": spec, "inputs": W.sweep_inputs(model, spec),
-                                     "chunk": 1, "lanes": 1, "n_impacts": 1, "n_chunks": 1}), out / "sweep.json")
-    od.record("sweep.json")
+    out.mkdir()
+    inputs = W.sweep_inputs(model, spec) if hasattr(W, "sweep_inputs") else {}
+    (out / "sweep.json").write_text(json.dumps({"spec_hash": W.spec_hash(spec), "spec": spec, "inputs": inputs,
+                                                "chunk": 1, "lanes": 1, "n_impacts": 1, "n_chunks": 1}))
+    (out / MANIFEST).write_text(json.dumps({"command": "sweep", "files": ["sweep.json"]}))
     monkeypatch.setattr(W, "kept_plan", _sentinel)  # the checks come before the runs are built
     with pytest.raises(Computed):  # same inputs: resumed
         W.run_sweep(model, spec, out, log=lambda *a: None)
