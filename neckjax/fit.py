@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 
 CHECKPOINT = "checkpoint"
+FIT_FILES = ("fitted.json", "history.csv", "report.md", "provenance.json", "loss.png", "fit.png",
+             f"{CHECKPOINT}/config.json", f"{CHECKPOINT}/state.npz")  # what a fit writes into --out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -711,7 +713,7 @@ def run(args) -> int:
         if args.target is None or args.keys is None or args.out is None:
             raise CommandError("--target, --fit and --out are required (or --resume DIR)")
         out = Path(args.out)
-        od = claim_dir(out, "fit", force)  # before anything is computed
+        od = claim_dir(out, "fit", force, names=FIT_FILES)  # before anything is computed
         if od.resumable and not force and (out / "fitted.json").exists():
             raise CommandError(f"{out}: holds a finished fit (fitted.json); choose another --out (or --force)")
         if od.resumable and not force and (out / CHECKPOINT).exists():

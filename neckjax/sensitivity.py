@@ -233,6 +233,12 @@ def tornado(grp, output, path, synthetic: bool, top: int = 12):
     plt.close(fig)
 
 
+def _figures() -> list[tuple[str, str]]:
+    """(output, file name) of the report's tornado figures."""
+    return [(o, "tornado_" + o.split(" (")[0].replace(",", "").replace(" ", "_") + ".png")
+            for o in (OUTPUT_NAMES[5], OUTPUT_NAMES[3], OUTPUT_NAMES[0], OUTPUT_NAMES[6])]
+
+
 def run(args) -> int:
     from .cli import CommandError, _enable_x64
 
@@ -246,8 +252,8 @@ def run(args) -> int:
 
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    od = claim_dir(args.out, "sensitivity", args.force, names=("sensitivity.csv", "sensitivity_elements.csv",
-                                                                "report.md"))
+    od = claim_dir(args.out, "sensitivity", args.force,
+                   names=("sensitivity.csv", "sensitivity_elements.csv", "report.md", *(fn for _, fn in _figures())))
     cohort = read_cohort(args.cohort or default_cohort_dir())
     synthetic = bool(cohort.metadata.get("synthetic"))
     base = load_model(args.params)
@@ -269,11 +275,9 @@ def run(args) -> int:
     try:
         write_csv_atomic(el, tmp / "sensitivity_elements.csv")
         write_csv_atomic(grp, tmp / "sensitivity.csv")
-        figs = []
-        for o in (OUTPUT_NAMES[5], OUTPUT_NAMES[3], OUTPUT_NAMES[0], OUTPUT_NAMES[6]):
-            fn = "tornado_" + o.split(" (")[0].replace(",", "").replace(" ", "_") + ".png"
+        figs = _figures()
+        for o, fn in figs:
             tornado(grp, o, tmp / fn, synthetic)
-            figs.append((o, fn))
         lines = ["# Sensitivity of the study's results", ""]
         if synthetic:
             lines += [f"**SYNTHETIC COHORT** ({cohort.metadata.get('name')}): generated subjects and loads, not "

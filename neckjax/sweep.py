@@ -993,10 +993,10 @@ def run_sweep(base, spec: dict, out, log=None, max_chunks: int | None = None, de
         resumed = bool(resumed)
     if chunk % n_dev:
         raise ValueError(f"chunk ({chunk}) must be a multiple of the number of devices ({n_dev})")
-    from .io import check_memory
+    from .io import check_memory, run_bytes
 
     n_out = int(plan.runs[0].scenario.ts.shape[-1])
-    check_memory(int(_guess_bytes_per_impact(plan, dtype, impulses) * chunk),  # before compiling
+    check_memory(run_bytes(base.topology, plan.options, n_out, chunk, np.dtype(dtype).itemsize),  # before compiling
                  f"sweep: a chunk of {chunk} impact(s) of {n_out} output samples")
     t0 = time.perf_counter()
     compiled, per_impact = compile_chunk(plan, chunk, dtype, mesh, impulses, lanes, prefetch)
