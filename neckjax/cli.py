@@ -1,7 +1,9 @@
 """Command line: ``python -m neckjax <command>``.
 
 Every command has ``--help``, exits non-zero with a one-line reason on bad input, and writes
-nothing partial (outputs are written whole, at the end, and only on success).
+nothing partial (outputs are written whole, at the end, and only on success). Output paths are
+checked before anything is computed, and no command deletes a file it did not write
+(:mod:`neckjax.outputs`).
 """
 
 from __future__ import annotations
@@ -227,11 +229,9 @@ def _cmd_study(args) -> int:
 
     from .cohort_io import default_cohort_dir, read_cohort
     from .model import load_model
-    from .simulate import Options
-    from .study import run_study, write_study
-
     from .outputs import claim_dir
-    from .study import STUDY_FILES
+    from .simulate import Options
+    from .study import STUDY_FILES, run_study, write_study
 
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))

@@ -53,12 +53,12 @@ OPTIONAL_COLUMNS = {
 COMMON_OPTIONAL = ("note",)  # free text, allowed in every table
 
 
-def read_csv_strings(path: str | Path, known=None, what: str = "CSV table") -> pd.DataFrame:
+def read_csv_strings(path: str | Path, known=None, what: str = "CSV table", header: bool = True) -> pd.DataFrame:
     """Read a CSV file as strings: the one reader of every table of neckjax.
 
     Lines whose first non-blank character is ``#`` are comments and blank lines are skipped
-    (anywhere in the file); the first other line is the header. Every row must have as many
-    values as the header has names, and with ``known`` (the accepted column names) a column not
+    (anywhere in the file); the first other line is the header (``header=False``: none, the
+    columns are numbered from 0). Every row must have as many values as the header has names, and with ``known`` (the accepted column names) a column not
     among them is refused, naming the closest known one.
 
     Raises:
@@ -82,6 +82,9 @@ def read_csv_strings(path: str | Path, known=None, what: str = "CSV table") -> p
         rows = list(csv.reader([ln for _, ln in lines], strict=True))
     except csv.Error as e:
         raise ValueError(f"{path}: not a readable {what} ({e})") from None
+    if not header:
+        rows.insert(0, [str(i) for i in range(len(rows[0]))])
+        lines.insert(0, (0, ""))
     header = [h.strip() for h in rows[0]]
     for c in header:
         if not c:

@@ -134,14 +134,23 @@ def _mattucci_element(group: str, level: str, side: str | None) -> str:
 
 
 def _read_two_columns(f: Path) -> np.ndarray:
+    """A curve file without header (:func:`neckjax.io.read_csv_strings`): displacement mm, force N."""
+    from .io import read_csv_strings
+
     try:
-        a = np.loadtxt(f, delimiter=",", ndmin=2)
+        df = read_csv_strings(f, header=False)
+    except ValueError as e:
+        if "no header line" in str(e):
+            raise ValueError(f"{f}: empty curve") from None
+        raise
+    if df.shape[1] != 2:
+        raise ValueError(f"{f}: expected two columns (displacement mm, force N), got {df.shape[1]}")
+    try:
+        a = df.apply(lambda c: c.str.strip()).to_numpy().astype(float)
     except ValueError as e:
         raise ValueError(f"{f}: not a two-column numeric CSV ({e})") from None
     if a.size == 0:
         raise ValueError(f"{f}: empty curve")
-    if a.shape[1] != 2:
-        raise ValueError(f"{f}: expected two columns (displacement mm, force N), got {a.shape[1]}")
     return a
 
 
