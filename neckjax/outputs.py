@@ -95,11 +95,12 @@ class OutputDir:
 
     def check_names(self, names) -> None:
         """Refuse when a file or folder of the user sits where the command writes ``names`` (relative)."""
+        own = self.listed | self.files
         for rel in names:
             dst = self.out / rel
-            if dst.exists() and not dst.is_dir() and rel not in self.listed:
+            if dst.exists() and not dst.is_dir() and rel not in own:
                 raise OutputError(f"{self.out}: {rel} exists and was not written by neckjax; nothing replaced")
-            if dst.is_dir() and not any(x == rel or x.startswith(rel + "/") for x in self.listed):
+            if dst.is_dir() and not any(x == rel or x.startswith(rel + "/") for x in own):
                 if any(dst.iterdir()):
                     raise OutputError(f"{self.out}: {rel}/ exists and was not written by neckjax; nothing replaced")
 
@@ -129,7 +130,7 @@ class OutputDir:
                 os.replace(tmp, self.out)  # one rename (onto an empty directory too)
                 self._staging = None
                 return new
-            for rel in sorted(self.listed - set(new)):  # the previous output's files this one has not
+            for rel in sorted((self.listed | self.files) - set(new)):  # its earlier files this output has not
                 self._remove(rel)
             for rel in new:
                 dst = self.out / rel

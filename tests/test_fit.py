@@ -15,7 +15,7 @@ import pytest
 
 from neckjax import targets as T
 from neckjax.cli import main
-from neckjax.fit import FitInterrupted, FitSettings, build_problem, objective, optimize
+from neckjax.fit import CHECKPOINT_FILE, FitInterrupted, FitSettings, build_problem, objective, optimize
 from neckjax.model import scale_model
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -148,7 +148,8 @@ def test_fit_resume_equals_uninterrupted(tmp_path):
 
     with pytest.raises(FitInterrupted):
         optimize(pr, st, tmp_path / "b", log=_quiet, callback=stop)
-    assert len(pd.read_csv(tmp_path / "b" / "history.csv")) == 3
+    with np.load(tmp_path / "b" / CHECKPOINT_FILE) as ck:  # the checkpoint: one file
+        assert len(json.loads(ck["history_json"].tobytes())) == 3
     got, gloss, ghist, _ = optimize(pr, st, tmp_path / "b", resume=True, log=_quiet)
     assert got == want and gloss == wloss
     pd.testing.assert_frame_equal(pd.DataFrame(ghist).drop(columns="step_s"),
