@@ -34,6 +34,8 @@ SIDES = ("L", "R")
 
 SUBJECT_SCHEMA = {"subject": "str", "sex": "str", "mass_kg": "pos", "neck_length_m": "pos",
                   "strength_flexion_N": "pos", "strength_lateral_N": "pos"}
+# further columns subjects.csv may have (informational, but dominant_side), any other is refused
+SUBJECT_OPTIONAL = ("dominant_side", "stature_m", "strength_flexion_Nm", "strength_lateral_Nm")
 FORCE_SCHEMA = {"time_s": "float", "force_N": "nonneg"}
 KINEMATICS_SCHEMA = {"time_s": "float", "angular_velocity_rad_s": "float",
                      "angular_acceleration_rad_s2": "float", "linear_acceleration_m_s2": "float"}
@@ -51,7 +53,8 @@ class Cohort:
 
     Attributes:
         subjects: one row per subject, columns of ``SUBJECT_SCHEMA`` in SI (kg, m, N) plus
-            ``dominant_side`` ("L"/"R", default "R") and any extra columns of the file.
+            ``dominant_side`` ("L"/"R", default "R") and the informational columns of
+            ``SUBJECT_OPTIONAL`` the file has.
         forces: ``(subject, condition) -> array (n_samples, 2)``: column 0 time (s, 0 at the
             rig's 50 N trigger), column 1 force magnitude (N, >= 0) through the head mass centre.
         kinematics: ``(subject, condition) -> array (n_samples, 4)``: time (s), planar angular
@@ -104,7 +107,7 @@ def _read_metadata(path: Path) -> dict:
 def _read_subjects(path: Path) -> pd.DataFrame:
     if not path.is_file():
         raise ValueError(f"{path}: missing (a cohort needs subjects.csv)")
-    df = read_table(path, SUBJECT_SCHEMA)
+    df = read_table(path, SUBJECT_SCHEMA, optional=SUBJECT_OPTIONAL)
     bad = ~df["sex"].isin(SEXES)
     if bad.any():
         i = int(np.argmax(bad.values))
@@ -171,7 +174,7 @@ def _read_series(path: Path, schema: dict[str, str]) -> np.ndarray:
     if np.any(dt <= 0):
         j = int(np.argmax(dt <= 0))
         kind = "repeated" if dt[j] == 0 else "not increasing"
-        raise ValueError(f"{path} row {j + 2}: time_s {kind} ({a[j + 1, 0]!r} after {a[j, 0]!r}); "
+        raise ValueError(f"{path} row {j + 2}: time_s {kind} ({float(a[j + 1, 0]):g} after {float(a[j, 0]):g}); "
                          f"times must be sorted and strictly increasing")
     return a
 
@@ -210,7 +213,7 @@ def read_cohort(path: str | Path) -> Cohort:
         a = _read_series(f, FORCE_SCHEMA)
         if not (a[0, 0] < 0.0 < a[-1, 0]):
             raise ValueError(f"{f}: time_s must start before 0 (pre-trigger samples) and end after 0 "
-                             f"(time 0 is the 50 N trigger), got {a[0, 0]!r} .. {a[-1, 0]!r}")
+                             f"(time 0 is the 50 N trigger), got {float(a[0, 0]):g} .. {float(a[-1, 0]):g}")
         forces[key] = a
     kinematics = {key: _read_series(f, KINEMATICS_SCHEMA) for key, f in kin_files.items()}
     return Cohort(subjects=subjects, forces=forces, kinematics=kinematics, metadata=meta, path=root)

@@ -347,8 +347,11 @@ def import_osim(path: str | Path, out: str | Path, table_s1: str | Path | None =
     bodies_osim = pd.DataFrame(rows_osim)
 
     # --- bodies (Table S1 masses and inertias, .osim mass centres) ----------------------------
+    from .io import read_table
+
     s1_path = Path(table_s1) if table_s1 is not None else TABLE_S1_CSV
-    s1 = pd.read_csv(s1_path, comment="#")
+    s1 = read_table(s1_path, {"body": "str", "mass_kg": "nonneg", "I_AP_kgcm2": "nonneg", "I_LR_kgcm2": "nonneg",
+                              "I_SI_kgcm2": "nonneg"})
     missing = set(order) - set(s1["body"])
     if missing:
         raise ValueError(f"{s1_path}: no Table S1 row for bodies {sorted(missing)}")
