@@ -162,7 +162,11 @@ def test_fit_cli_writes_results_and_resumes(tmp_path, capsys):
     tgt = ROOT / "fits" / "data" / "rate_c6c7_shear.csv"
     assert main(["fit", "--target", str(tgt), "--fit", "m_rate", "--out", str(out), "--quiet"]) == 0
     fitted = json.loads((out / "fitted.json").read_text())
-    assert set(fitted) == {"m_rate", "loss"} and 0.01 < fitted["m_rate"] < 1
+    # the stored fit of the same data (fits/rate-c6c7-shear, the same settings): the same minimum
+    stored = json.loads((ROOT / "fits" / "rate-c6c7-shear" / "fitted.json").read_text())
+    assert set(fitted) == set(stored) == {"m_rate", "loss"}
+    # measured: equal bit for bit; 1e-9 leaves room for round-off of another JAX or BLAS
+    assert abs(fitted["m_rate"] / stored["m_rate"] - 1) < 1e-9 and abs(fitted["loss"] / stored["loss"] - 1) < 1e-9
     for f in ("history.csv", "report.md", "provenance.json", "loss.png", "fit.png"):
         assert (out / f).is_file(), f
     assert not (out / "checkpoint").exists()

@@ -126,8 +126,6 @@ def test_curves_match_opensim(ref):
 
 def test_replaced_muscle_properties(ref):
     # What DeGrooteFregly2016Muscle.replaceMuscles gave the .osim's 72 muscles in OpenSim 4.6.
-    if "replaced_passive_strain" not in ref:
-        pytest.skip("reference written without the shared .osim")
     assert ref["replaced_passive_strain"].shape == (72,)
     np.testing.assert_array_equal(ref["replaced_passive_strain"], M.PASSIVE_STRAIN)
     np.testing.assert_array_equal(ref["replaced_tendon_strain"], M.TENDON_STRAIN)

@@ -19,16 +19,37 @@ def one_subject(model):
     return coh, run_study(model, coh, log=lambda *a: None)
 
 
+def _least_residual(A, b, lo, hi):
+    """The smallest sum |A a + b| over lo <= a <= hi (a linear program of its own, no activation cost)."""
+    from scipy.optimize import linprog
+
+    m, n = A.shape
+    res = linprog(np.concatenate([np.zeros(n), np.ones(2 * m)]), A_eq=np.hstack([A, np.eye(m), -np.eye(m)]),
+                  b_eq=-b, bounds=list(zip(lo, hi)) + [(0, None)] * (2 * m), method="highs")
+    assert res.status == 0
+    return res.fun
+
+
 def test_activation_sets_hold_static_balance(model):
+    """Relaxed: balance holds exactly. Cocontracted: with SCM fixed at 80 % no activation set in
+    [0.01, 1] balances the first coordinate (measured 0.264 N m left); the set found leaves the
+    least residual the bounds allow (a separate program minimising only the residual), on that
+    coordinate alone."""
+    terms = C.balance_terms(model, True, np.e)
+    groups = np.array(model.topology.muscle_groups)
+    sols = {}
     for state, scm in (("relaxed", 0.2), ("cocontracted", 0.8)):
-        sol = C.estimate_activations(model, state)
-        groups = np.array(model.topology.muscle_groups)
+        sol = sols[state] = C.estimate_activations(model, state, terms=terms)
         assert np.allclose(sol.activation[groups == "SCM"], scm)
         assert np.all((sol.activation >= 0.01 - 1e-12) & (sol.activation <= 1 + 1e-12))
-        print(state, "total", sol.total, "max residual (N m)", np.abs(sol.residual).max())
-        assert np.abs(sol.residual).max() < 1e-6 if state == "relaxed" else True
-    relaxed, cocon = C.estimate_activations(model, "relaxed"), C.estimate_activations(model, "cocontracted")
-    assert cocon.total > 2 * relaxed.total
+        lo, hi = np.where(groups == "SCM", scm, 0.01), np.where(groups == "SCM", scm, 1.0)
+        least = _least_residual(*terms, lo, hi)
+        print(state, "total", sol.total, "residual (N m)", np.abs(sol.residual).sum(), "least possible", least)
+        assert abs(np.abs(sol.residual).sum() - least) < 1e-9
+    assert np.abs(sols["relaxed"].residual).max() < 1e-12
+    r = sols["cocontracted"].residual
+    assert abs(r[0]) > 0.1 and np.abs(r[1:]).max() < 1e-12
+    assert sols["cocontracted"].total > 2 * sols["relaxed"].total
 
 
 def test_strength_scales_with_f0(model):
