@@ -165,10 +165,16 @@ def balance_terms(model: Model, ligaments: bool = True, log_base: float = np.e):
     from .executables import compile_cached, executable_dir
 
     ligaments, log_base = bool(ligaments), float(log_base)
-    if executable_dir() is None:
-        return tuple(np.asarray(x) for x in _balance_terms(model, ligaments, log_base))
     arrays, static = eqx.partition(model, eqx.is_array)
     key = (ligaments, log_base, jax.tree.structure(arrays), tuple((x.shape, x.dtype) for x in jax.tree.leaves(arrays)))
+    if executable_dir() is None:
+        # compiled once per process and kept here, where jax.clear_caches (which the test suite
+        # calls after each file) does not drop it: a study or sweep set-up needs it for every subject
+        key += (repr(jax.tree.leaves(static)),)
+        if key not in _BALANCE_PROGRAMS:
+            _BALANCE_PROGRAMS[key] = jax.jit(lambda a: _balance_terms(eqx.combine(a, static), ligaments, log_base)
+                                             ).lower(arrays).compile()
+        return tuple(np.asarray(x) for x in _BALANCE_PROGRAMS[key](arrays))
     if key not in _BALANCE_PROGRAMS:
         _BALANCE_PROGRAMS[key] = compile_cached(
             lambda a: _balance_terms(eqx.combine(a, static), ligaments, log_base), (arrays,),

@@ -30,3 +30,16 @@ def _release_compiled_programs():
     development machine (not reproducible in isolation, cause unknown), so the process is kept small."""
     yield
     jax.clear_caches()
+
+
+# The files that take longest (study runs, fits and gradients through whole impacts, sweeps and
+# their subprocesses) run first, so that the test processes (-n auto, a file to one process) end
+# together rather than waiting on one long file started last.
+LONG_FILES = ("test_study.py", "test_fit.py", "test_simulate.py", "test_sensitivity.py", "test_sweep.py",
+              "test_executables.py", "test_sweep_sharded.py", "test_export_osim.py", "test_cohort_io.py",
+              "test_torso.py", "test_mortensen6.py", "test_free_torso.py", "test_cli_foundation.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
