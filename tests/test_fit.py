@@ -230,20 +230,25 @@ def fourth_order_difference(f, x, h):
     return np.array(out)
 
 
-def test_kinematics_gradient_equals_central_differences(recovery_files):
-    """The fitter's gradient (reverse mode through the 300 ms solve) against central differences
-    of the same loss, float64: within 1e-5 relative. C1-smooth ligament law (the exact law's kinks
-    sit at the rest lengths, where the neutral posture puts every element, and make the
-    derivative of the discrete solution ill-defined) and a tight tolerance, so that the
+@pytest.mark.parametrize("t_end", [0.1, pytest.param(0.3, marks=pytest.mark.slow)])
+def test_kinematics_gradient_equals_central_differences(recovery_files, t_end, tmp_path):
+    """The fitter's gradient (reverse mode through the solve) against central differences of the
+    same loss, float64: within 1e-5 relative. The default run fits the first 100 ms of the
+    measured trajectory (70 ms of the load), the slow tier all 300 ms. C1-smooth ligament law (the
+    exact law's kinks sit at the rest lengths, where the neutral posture puts every element, and
+    make the derivative of the discrete solution ill-defined) and a tight tolerance, so that the
     differences are not drowned by the adaptive solver's noise (~rtol / h; h = 2e-4, where the
     fourth-order truncation error of this C2 loss is ~1e-6)."""
     d = recovery_files
     spec = json.loads((d / "scenario.json").read_text())
     spec["model"]["smooth_ligaments"] = True
     spec["solver"] = {"rtol": 1e-12, "atol": 1e-14, "max_steps": 200000}
-    (d / "scenario_smooth.json").write_text(json.dumps(spec))
-    pr = build_problem("kinematics", d / "measured" / "trajectory.csv", ["m_rate", "E_lin:AF", "F0:SCM"],
-                       d / "scenario_smooth.json", log=_quiet)
+    spec["t_end"] = t_end
+    (tmp_path / "scenario_smooth.json").write_text(json.dumps(spec))
+    measured = pd.read_csv(d / "measured" / "trajectory.csv")
+    measured[measured["time"] <= t_end + 1e-12].to_csv(tmp_path / "measured.csv", index=False)
+    pr = build_problem("kinematics", tmp_path / "measured.csv", ["m_rate", "E_lin:AF", "F0:SCM"],
+                       tmp_path / "scenario_smooth.json", log=_quiet)
     f = objective(pr, FitSettings())
     z0 = jnp.array([0.05, -0.05, 0.02])
     g = np.asarray(jax.jit(jax.grad(f))(z0))
