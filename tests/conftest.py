@@ -3,10 +3,10 @@ from pathlib import Path
 
 # The commands' persistent compilation cache stays off in the tests (commands run in-process here;
 # the cache is exercised by the sweep tests in subprocesses and measured in benchmarks/). A cache
-# for the test session would not shorten a first run: JAX does not store the solver programs,
-# whose equinox runtime checks are host callbacks, and the programs a run compiles again are few
-# (the static-balance terms, kept in the process by neckjax.cohort); it would also switch on
-# neckjax's own program store and kept sweep plans under the tests.
+# for the test session would shorten a first run only by programs compiled twice in it, and JAX
+# does not store the solver programs (their equinox runtime checks are host callbacks); the
+# costliest repeated one, the static-balance terms, is kept in the process by neckjax.cohort. It
+# would also switch on neckjax's own program store and kept sweep plans under the tests.
 os.environ.setdefault("NECKJAX_COMPILATION_CACHE", "off")
 
 import jax  # noqa: E402
