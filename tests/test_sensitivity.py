@@ -60,11 +60,19 @@ def test_outputs_are_the_studys_impulse_shares(one_run):
 def test_all_outputs_derivatives_equal_central_differences(model):
     """d (every output) / d ln(E_lin:AF) by reverse mode = central differences within 1e-5
     relative, through SYN01's relaxed extension run (30 ms pre-load + 300 ms), C2-smooth law,
-    rtol 1e-12; fourth-order differences with h = 3e-3 (measured: shares 6e-8 ... 1e-6, peak
-    angle and angular velocity 2e-8 and 9e-6; the peak angular acceleration, set by the load, has
-    derivative 0 both ways). AF is the group that carries the T1-C7 moment in extension, so every
-    share depends on it well above the differences' noise (with E_lin:ALL the deceleration
-    derivatives are ~1e-6 and central differences of this run are noise there).
+    rtol 1e-12; fourth-order differences. AF is the group that carries the T1-C7 moment in
+    extension, so every share depends on it well above the differences' noise (with E_lin:ALL the
+    deceleration derivatives are ~1e-6 and central differences of this run are noise there); the
+    peak angular acceleration, set by the load, has derivative 0 both ways.
+
+    h = 3e-3 (measured: shares 6e-8 ... 1e-6, peak angle 2e-8), but h = 1.5e-3 for the peak
+    angular velocity. That peak is the value at one sample (sample 188 is the maximum at every
+    point of the stencil: its neighbours lie 2.6e-4 and 5.5e-4 rad/s lower, the stencil moves
+    the values by at most 4.4e-5). Its fourth differences at h = 3e-3 are ~50 against a first
+    derivative of -7.4e-3: the fourth-order stencil does no better than second order there (the
+    second-order differences' errors: 6.6e-5 at h, 3.1e-4 at 2h), as for a function of limited
+    smoothness (the ligament law is C2), and its error is 1.6e-5 at h = 3e-3, 2.6e-6 at
+    h = 1.5e-3.
     """
     cohort = read_cohort(default_cohort_dir())
     opts = Options(muscles="rigid", smooth_ligaments=True, rtol=1e-12, atol=1e-14, max_steps=300_000)
@@ -81,8 +89,13 @@ def test_all_outputs_derivatives_equal_central_differences(model):
     ad = np.asarray(jax.jit(jax.jacrev(f))(0.0))
     fj = jax.jit(f)
     h = 3e-3
-    v = {k: np.asarray(fj(k * h)) for k in (-2, -1, 1, 2)}
-    fd = (8 * (v[1] - v[-1]) - (v[2] - v[-2])) / (12 * h)
-    print("reverse mode", ad, "\ncentral differences", fd)
+    v = {k: np.asarray(fj(k * h)) for k in (-2, -1, -0.5, 0.5, 1, 2)}
+
+    def fourth_order(a1, a2, step):  # the stencil at +-step, +-2 step: a1 = step / h, a2 = 2 a1
+        return (8 * (v[a1] - v[-a1]) - (v[a2] - v[-a2])) / (12 * step)
+
+    fd = fourth_order(1, 2, h)
+    fd[7] = fourth_order(0.5, 1, h / 2)[7]  # the peak angular velocity
+    print("reverse mode", ad, "\ncentral differences", fd, "\npeak angular velocity at h = 3e-3", fourth_order(1, 2, h)[7])
     assert np.all(np.abs(ad[:8]) > 1e-4)  # every share and the peak angle and velocity depend on AF
     np.testing.assert_allclose(ad, fd, rtol=1e-5, atol=0)
