@@ -255,7 +255,7 @@ def commands(a):
     import tempfile
 
     tmp = Path(tempfile.mkdtemp(prefix="neckjax-bench-"))
-    res = {"load_before": load(), "python": sys.executable, "runs": []}
+    res = {"machine": machine(), "load_before": load(), "python": sys.executable, "runs": []}
     spec40 = {"cohort": "default", "conditions": ["extension_relaxed", "extension_cocontracted", "lateral_relaxed",
                                                   "lateral_cocontracted"]}
     if a.sweep_solver:
