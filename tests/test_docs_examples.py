@@ -10,8 +10,9 @@ fence may hold one marker:
 Python blocks are executed in this process with a fresh namespace; shell blocks run in bash
 (``set -euo pipefail``) with this interpreter's ``bin`` first on PATH; in ``console`` blocks only
 the lines starting with ``$ `` are commands. Each block runs in an empty temporary directory in which
-the repository's top-level files and folders are linked, so an example may name repository files
-(``fits/data/...``) by their relative path, and writes its outputs inside the temporary directory.
+the repository's folders ``fits data neckjax notebooks benchmarks tests`` are linked, so an example may
+name repository files (``fits/data/...``) by their relative path; examples write their outputs under
+``out/`` or ``results/``, inside the temporary directory.
 Other blocks (json, text) are not examples.
 """
 
@@ -34,7 +35,8 @@ LANGUAGES = {"python": "python", "py": "python", "bash": "shell", "sh": "shell",
              "console": "console"}
 FENCE = re.compile(r"^(```+|~~~+)\s*([\w+-]*)")
 MARKER = re.compile(r"^<!--\s*(.*?)\s*-->$")
-NOT_LINKED = {".git", "site", "results", "out", ".venv", "venv", ".pytest_cache"}
+# repository folders an example may read by their relative path (examples write under out/ or results/)
+LINKED = ("fits", "data", "neckjax", "notebooks", "benchmarks", "tests")
 TIMEOUT_S = {"fast": 120, "slow": 1200}
 
 
@@ -114,9 +116,9 @@ def test_benchmark_results_are_generated_from_the_json_files():
 
 @pytest.fixture
 def workdir(tmp_path, monkeypatch):
-    for entry in REPO.iterdir():
-        if entry.name not in NOT_LINKED:
-            (tmp_path / entry.name).symlink_to(entry, target_is_directory=entry.is_dir())
+    for name in LINKED:
+        if (REPO / name).exists():
+            (tmp_path / name).symlink_to(REPO / name, target_is_directory=True)
     monkeypatch.chdir(tmp_path)
     return tmp_path
 
