@@ -16,7 +16,7 @@ USER_ERRORS = (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryEr
 
 # Modules that add a command: each defines ``add_parser(subparsers)`` (which sets ``func``) and
 # keeps its heavy imports inside the command function, so that ``--help`` stays fast.
-COMMAND_MODULES: tuple[str, ...] = ("sweep", "fit", "sensitivity", "export_osim")
+COMMAND_MODULES: tuple[str, ...] = ("sweep", "fit", "sensitivity", "export_osim", "validate")
 
 
 class CommandError(Exception):

@@ -335,15 +335,23 @@ def vector_field(t, y: State, args):
     model, scenario, options = args
     if options.free_torso:
         return _free_torso_vector_field(t, y, model, scenario, options)
+    qdd, _, forces, _ = accelerations(t, y, model, scenario, options)
+    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate)
+
+
+def accelerations(t, y: State, model, scenario, options):
+    """q̈ of a fixed or prescribed torso, with the element kinematics, forces and body wrenches
+    it came from (the vector field's stages, for outputs that need them: ``neckjax.head``)."""
     kin = element_kinematics(model, scenario, options, y.q, y.u)
     forces = element_forces(model, options, scenario, t, kin, y.fiber)
-    tau = jnp.einsum("bsk,bs->k", kin.J, body_wrenches(model, options, kin, forces))
+    W = body_wrenches(model, options, kin, forces)
+    tau = jnp.einsum("bsk,bs->k", kin.J, W)
     if scenario.torso is None:
         qdd = dynamics.jacobian_dynamics(model, kin.R, kin.o, kin.J, kin.axis, kin.center, y.u, tau, free=scenario.free)
     else:
         _, base_v, base_a = base_motion(scenario.torso, t)
         qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=base_v, base_a=base_a)
-    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate)
+    return qdd, kin, forces, W
 
 
 def _free_torso_vector_field(t, y: State, model, scenario, options):

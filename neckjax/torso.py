@@ -38,6 +38,9 @@ class TorsoMotion(eqx.Module):
     v: Float[Array, "n_knots 6"]  # m/s, rad/s
     a: Float[Array, "n_knots 6"]  # m/s^2, rad/s^2
     point: Float[Array, "3"]  # m, torso frame: the point whose translation the channels give
+    # the sled's own translation (m, m/s, m/s^2; ground axes) at the knots, already included in
+    # the first three channels (zeros without a sled pulse): positions relative to the sled
+    sled: Float[Array, "n_knots 3 3"] | None = None
 
 
 def rotation(theta):
@@ -46,28 +49,53 @@ def rotation(theta):
     return axis_angle(e[2], theta[0]) @ axis_angle(e[0], theta[1]) @ axis_angle(e[1], theta[2])
 
 
-def channels(motion: TorsoMotion, t):
-    """(x, v, a) of the six channels at time ``t`` (each (6,)): the piecewise cubic of the knots."""
-    tk = motion.t
+def _cubic(tk, xk, vk, ak, t):
+    """(x, v, a) at ``t`` of the piecewise cubic with knot values, rates and second derivatives."""
     n = tk.shape[0]
     if n == 1:
         dt = t - tk[0]
-        return motion.x[0] + motion.v[0] * dt, motion.v[0], jnp.zeros_like(motion.a[0])
+        return xk[0] + vk[0] * dt, vk[0], jnp.zeros_like(ak[0])
     k = jnp.clip(jnp.searchsorted(tk, t, side="right") - 1, 0, n - 2)
     h = tk[k + 1] - tk[k]
-    tau = jnp.clip(t - tk[k], 0.0, h)
-    x0, v0, a0, a1 = motion.x[k], motion.v[k], motion.a[k], motion.a[k + 1]
+    tau = t - tk[k]  # in [0, h] inside the samples (outside, the ends below apply); no clip, whose
+    # derivative in t is 1/2 at a knot
+    x0, v0, a0, a1 = xk[k], vk[k], ak[k], ak[k + 1]
     j = (a1 - a0) / h  # jerk of the segment
     x = x0 + v0 * tau + a0 * tau ** 2 / 2 + j * tau ** 3 / 6
     v = v0 + a0 * tau + j * tau ** 2 / 2
     a = a0 + j * tau
     # outside the samples: constant rate from the end knot
     before, after = t < tk[0], t > tk[-1]
-    x = jnp.where(before, motion.x[0] + motion.v[0] * (t - tk[0]),
-                  jnp.where(after, motion.x[-1] + motion.v[-1] * (t - tk[-1]), x))
-    v = jnp.where(before, motion.v[0], jnp.where(after, motion.v[-1], v))
+    x = jnp.where(before, xk[0] + vk[0] * (t - tk[0]), jnp.where(after, xk[-1] + vk[-1] * (t - tk[-1]), x))
+    v = jnp.where(before, vk[0], jnp.where(after, vk[-1], v))
     a = jnp.where(before | after, 0.0, a)
     return x, v, a
+
+
+def channels(motion: TorsoMotion, t):
+    """(x, v, a) of the six channels at time ``t`` (each (6,)): the piecewise cubic of the knots."""
+    return _cubic(motion.t, motion.x, motion.v, motion.a, t)
+
+
+def sled_translation(motion: TorsoMotion, t):
+    """(x, v, a) of the sled at time ``t`` (each (3,), ground axes); zeros without a sled pulse."""
+    if motion.sled is None:
+        z = jnp.zeros(3, dtype=motion.x.dtype)
+        return z, z, z
+    return _cubic(motion.t, motion.sled[:, 0], motion.sled[:, 1], motion.sled[:, 2], t)
+
+
+def torso_pose(motion: TorsoMotion | None, t, dtype=None):
+    """Orientation R (torso -> ground) and origin (m, ground) of the torso at time ``t``.
+
+    Ground is the torso's frame at rest: with zero channels the torso origin is at the ground
+    origin, and the channels' translation moves ``point`` from its rest position ``point``.
+    """
+    if motion is None:
+        return jnp.eye(3, dtype=dtype), jnp.zeros(3, dtype=dtype)
+    x, _, _ = channels(motion, t)
+    R = rotation(x[3:])
+    return R, motion.point + x[:3] - R @ motion.point
 
 
 def base_motion(motion: TorsoMotion, t):
@@ -126,30 +154,79 @@ def _from_values(t, val):
 
 
 TORSO_KEYS = {"t", "acceleration", "displacement", "velocity", "angular_acceleration", "rotation",
-              "angular_velocity", "point"}
+              "angular_velocity", "point", "sled_acceleration", "axes", "units"}
+
+# Axes a sled test's channels may be given in: rows [X, Y, Z] (and rotations about X, Y, Z), as
+# the model's axes of each (a signed permutation: model vector = P @ sled-axes vector).
+AXES = {
+    "model": np.eye(3),  # x anterior, y superior, z right (OpenSim)
+    # X forward, Y left, Z up (the NBDL data): model x = X, y = Z, z = -Y
+    "x-forward-y-left-z-up": np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]),
+    # SAE J211: X forward, Y right, Z down: model x = X, y = -Z, z = Y
+    "sae-j211": np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]),
+}
+UNITS = {"time": {"s": 1.0, "ms": 1e-3}, "length": {"m": 1.0, "mm": 1e-3},
+         "angle": {"rad": 1.0, "deg": np.pi / 180},
+         "acceleration": {"m/s^2": 1.0, "g": 9.80665}}
+# Readings no sled test's torso makes, refused as wrong units (a value in mm read as m, degrees
+# read as radians, g read as mm/s^2):
+MAX_RELATIVE_DISPLACEMENT = 1.0  # m, torso point relative to the sled
+MAX_ANGLE = np.pi  # rad, torso rotation from upright
+MAX_ACCELERATION = 5000.0  # m/s^2 (about 510 g)
 
 
 def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> TorsoMotion:
     """Validate a scenario's ``"torso"`` object and build its :class:`TorsoMotion`.
 
-    Fields: ``t`` (s, increasing); translation as ``acceleration`` (m/s^2) or ``displacement``
-    (m), ground frame, of ``point`` ([x, y, z] m in the torso frame, default [0, 0, 0], the torso
-    origin); rotation as ``angular_acceleration`` (rad/s^2) or ``rotation`` (rad): second
-    derivatives or values of (gndpitch, gndroll, gndyaw); ``velocity`` / ``angular_velocity``
-    ([3], rates at t[0], with accelerations only; default 0). One row of 3 per time. Missing
-    translation or rotation: none.
+    Fields: ``t`` (increasing); translation as ``acceleration`` (inertial) or ``displacement``
+    (ground frame; relative to the sled when ``sled_acceleration`` is given), of ``point`` ([x, y,
+    z] m in the model's torso frame, default [0, 0, 0], the torso origin); ``sled_acceleration``:
+    the sled pulse (inertial; the torso moves with the sled plus ``displacement``); rotation as
+    ``angular_acceleration`` or ``rotation``: second derivatives or values of the torso's rotation
+    angles from upright; ``velocity`` / ``angular_velocity`` ([3], rates at t[0], with
+    accelerations only; default 0). One row of 3 per time. ``axes``: what a row's X, Y, Z are
+    (:data:`AXES`; rotations are about those axes, carried to the model's z, x, y and composed
+    R = Rz Rx Ry there); ``units``: of time, length, angle, acceleration (:data:`UNITS`; SI by
+    default). Missing translation or rotation: none.
     """
     if not isinstance(spec, dict) or set(spec) - TORSO_KEYS:
         bad = sorted(set(spec) - TORSO_KEYS) if isinstance(spec, dict) else spec
         raise ValueError(f"{where}: torso: unknown field(s) {bad}; fields: {sorted(TORSO_KEYS)}")
     if "t" not in spec:
         raise ValueError(f"{where}: torso.t (sample times, s) is missing")
-    t = _np(spec["t"], "t", where, ())
+    axes = spec.get("axes", "model")
+    if axes not in AXES:
+        raise ValueError(f"{where}: torso.axes must be one of {sorted(AXES)}, got {axes!r}")
+    P = AXES[axes]
+    units = spec.get("units", {})
+    if not isinstance(units, dict) or set(units) - set(UNITS):
+        raise ValueError(f"{where}: torso.units must be an object with keys {sorted(UNITS)}, got {units!r}")
+    factor = {}
+    for k, choices in UNITS.items():
+        u = units.get(k, next(iter(choices)))
+        if u not in choices:
+            raise ValueError(f"{where}: torso.units.{k} must be one of {sorted(choices)}, got {u!r}")
+        factor[k] = choices[u]
+    f_t, f_l, f_a, f_acc = factor["time"], factor["length"], factor["angle"], factor["acceleration"]
+    t = _np(spec["t"], "t", where, ()) * f_t
     if t.ndim != 1 or t.size == 0:
         raise ValueError(f"{where}: torso.t must be a non-empty list of times")
     if np.any(np.diff(t) <= 0):
         i = int(np.argmax(np.diff(t) <= 0)) + 1
         raise ValueError(f"{where}: torso.t must be increasing (sample {i}: {t[i]} after {t[i - 1]})")
+    if "sled_acceleration" in spec and "acceleration" in spec:
+        raise ValueError(f"{where}: torso: give sled_acceleration with a displacement relative to the sled, or the "
+                         "inertial acceleration (which already holds the sled pulse), not both")
+    # scale of each series to SI: (translation, rotation) x (values, rates, second derivatives)
+    scales = {"acceleration": f_acc, "displacement": f_l, "velocity": f_l / f_t, "sled_acceleration": f_acc,
+              "angular_acceleration": f_a / f_t ** 2, "rotation": f_a, "angular_velocity": f_a / f_t}
+
+    def series(key):
+        arr = _np(spec[key], key, where, (3,))
+        if arr.shape[0] != t.size:
+            raise ValueError(f"{where}: torso.{key} must hold one [x, y, z] per time ({t.size}), got {arr.shape[0]}")
+        return (arr * scales[key]) @ P.T
+
     parts = []
     for acc_key, val_key, rate_key in (("acceleration", "displacement", "velocity"),
                                        ("angular_acceleration", "rotation", "angular_velocity")):
@@ -158,30 +235,46 @@ def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> Torso
         if rate_key in spec and acc_key not in spec:
             raise ValueError(f"{where}: torso.{rate_key} goes with torso.{acc_key} (a spline of "
                              f"{val_key} sets its own rates)")
-        for key in (acc_key, val_key):
-            if key in spec:
-                arr = _np(spec[key], key, where, (3,))
-                if arr.shape[0] != t.size:
-                    raise ValueError(f"{where}: torso.{key} must hold one [x, y, z] per time ({t.size}), "
-                                     f"got {arr.shape[0]}")
         if acc_key in spec:
             v0 = _np(spec.get(rate_key, [0.0, 0.0, 0.0]), rate_key, where, ())
             if v0.shape != (3,):
                 raise ValueError(f"{where}: torso.{rate_key} must be [x, y, z]")
-            parts.append(_from_accelerations(t, _np(spec[acc_key], acc_key, where, (3,)), v0))
+            parts.append(_from_accelerations(t, series(acc_key), P @ (v0 * scales[rate_key])))
         elif val_key in spec:
-            parts.append(_from_values(t, _np(spec[val_key], val_key, where, (3,))))
+            parts.append(_from_values(t, series(val_key)))
         else:
             z = np.zeros((t.size, 3))
             parts.append((z, z, z))
+    if axes != "model":  # rows: angles about X, Y, Z, now about the model's x, y, z -> (gndpitch, gndroll,
+        # gndyaw) about z, x, y. In the model's axes the rows are the ground joint's coordinates themselves.
+        parts[1] = tuple(p[:, [2, 0, 1]] for p in parts[1])
+    if "sled_acceleration" in spec:
+        sled = _from_accelerations(t, series("sled_acceleration"), np.zeros(3))
+        if np.abs(parts[0][0]).max() > MAX_RELATIVE_DISPLACEMENT:
+            raise ValueError(f"{where}: torso.displacement relative to the sled reaches "
+                             f"{np.abs(parts[0][0]).max():.3g} m (over {MAX_RELATIVE_DISPLACEMENT} m): wrong units? "
+                             "(torso.units.length: \"mm\")")
+        parts[0] = tuple(a + b for a, b in zip(parts[0], sled))
+    else:
+        sled = (np.zeros((t.size, 3)),) * 3
+    if np.abs(parts[1][0]).max() > MAX_ANGLE:
+        raise ValueError(f"{where}: torso rotation reaches {np.abs(parts[1][0]).max():.3g} rad (over 180 deg): "
+                         "degrees read as radians? (torso.units.angle: \"deg\")")
+    for name, arr in (("acceleration", parts[0][2]), ("angular_acceleration", parts[1][2])):
+        if name == "acceleration" and np.abs(arr).max() > MAX_ACCELERATION:
+            raise ValueError(f"{where}: torso acceleration reaches {np.abs(arr).max():.3g} m/s^2 (over "
+                             f"{MAX_ACCELERATION:g}): wrong units? (torso.units.acceleration: \"g\")")
     point = _np(spec.get("point", [0.0, 0.0, 0.0]), "point", where, ())
     if point.shape != (3,):
         raise ValueError(f"{where}: torso.point must be [x, y, z] (m, torso frame)")
+    if np.abs(point).max() > 1.0:
+        raise ValueError(f"{where}: torso.point is in metres in the model's torso frame, got {point.tolist()}")
+
     def f(x):
         return jnp.asarray(x, dtype=dtype)
 
     return TorsoMotion(t=f(t), x=f(np.hstack([parts[0][0], parts[1][0]])), v=f(np.hstack([parts[0][1], parts[1][1]])),
-                       a=f(np.hstack([parts[0][2], parts[1][2]])), point=f(point))
+                       a=f(np.hstack([parts[0][2], parts[1][2]])), point=f(point), sled=f(np.stack(sled, axis=1)))
 
 
 # --- free torso (6 DOF) -------------------------------------------------------------------------
