@@ -40,6 +40,19 @@ def _second_derivative(t, x):
     return CubicSpline(t, x, bc_type="natural")(t, 2)
 
 
+T1_FILTER_HZ = 100.0  # default low-pass of the T1 channels that drive the model
+
+
+def lowpass(x, dt, cutoff_hz):
+    """Zero-phase 4th-order Butterworth low-pass (scipy ``filtfilt``); ``cutoff_hz`` 0: none."""
+    if not cutoff_hz:
+        return np.asarray(x, float)
+    from scipy.signal import butter, filtfilt
+
+    b, a = butter(4, cutoff_hz, fs=1.0 / dt)
+    return filtfilt(b, a, np.asarray(x, float))
+
+
 def read_subject(path) -> "pd.DataFrame":  # noqa: F821
     """Read and check one volunteer's file; every problem is a one-line ValueError."""
     import pandas as pd
@@ -79,30 +92,17 @@ def read_subject(path) -> "pd.DataFrame":  # noqa: F821
         raise ValueError(f"{path}: samples every {dt.mean():g} ms; the NBDL files (and head.csv) are at "
                          f"{OUTPUT_DT_MS} ms")
     ts = (t - t[0]) * 1e-3
-    for acc, fa, val, fv in CONSISTENCY:
-        a = vals[acc].to_numpy() * fa
-        d2 = _second_derivative(ts, vals[val].to_numpy() * fv)
+    for acc, fa, val, fv in CONSISTENCY:  # low-passed alike (the displacements are held steps)
+        a = lowpass(vals[acc].to_numpy() * fa, ts[1] - ts[0], T1_FILTER_HZ)
+        d2 = _second_derivative(ts, lowpass(vals[val].to_numpy() * fv, ts[1] - ts[0], T1_FILTER_HZ))
         if np.abs(a).max() == 0 or np.abs(d2).max() == 0:
             continue
         k = float(a @ d2 / (d2 @ d2))  # least-squares a = k d2
         r = float(np.corrcoef(a, d2)[0, 1])
-        if r > 0.9 and not (1 / 3 < k < 3):  # unambiguous: the two agree in shape, not in scale
+        if r > 0.8 and not (1 / 3 < k < 3):  # unambiguous: the two agree in shape, not in scale
             raise ValueError(f"{path}: {acc} is {k:.3g} x the second derivative of {val} in the stated units "
                              "(expected 1): one of them is in other units")
     return vals
-
-
-T1_FILTER_HZ = 100.0  # default low-pass of the T1 channels that drive the model
-
-
-def lowpass(x, dt, cutoff_hz):
-    """Zero-phase 4th-order Butterworth low-pass (scipy ``filtfilt``); ``cutoff_hz`` 0: none."""
-    if not cutoff_hz:
-        return np.asarray(x, float)
-    from scipy.signal import butter, filtfilt
-
-    b, a = butter(4, cutoff_hz, fs=1.0 / dt)
-    return filtfilt(b, a, np.asarray(x, float))
 
 
 def torso_spec(vals, point, cutoff_hz: float = T1_FILTER_HZ) -> dict:
