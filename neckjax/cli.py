@@ -93,8 +93,10 @@ def trajectory_table(names, ts, q, u):
     return pd.DataFrame(data)
 
 
-def run_scenarios(model, specs, where, log=print):
-    """Validate and run scenario dicts, batched by static options; returns [(name, table, steps)].
+def run_scenarios(model, specs, where, log=print, head=False):
+    """Validate and run scenario dicts, batched by static options; returns [(name, table, steps)]
+    (with ``head``: [(name, table, steps, head table, injury table)], ``neckjax.head``; None for a
+    free torso).
 
     Raises CommandError naming the run when any run fails (nothing is returned then).
     """
@@ -140,7 +142,27 @@ def run_scenarios(model, specs, where, log=print):
 
                 table = torso_table(table, traj.torso[j])
             out[k] = (names[k], table, int(traj.num_steps[j]))
+            if head:
+                out[k] = out[k] + _head_tables(built[k][3], built[k][1], opt, traj, j)
     return out
+
+
+def _head_tables(model, scenario, opt, traj, j):
+    """(head.csv, injury.csv) tables of run ``j`` of a batch; (None, None) for a free torso."""
+    from .head import head_samples, head_table, injury_table
+
+    if opt.free_torso:
+        return None, None
+    s = head_samples(model, scenario, opt, traj.ts[j], traj.q[j], traj.u[j], traj.fiber[j])
+    return head_table(traj.ts[j], s), injury_table(traj.ts[j], s)
+
+
+def _write_head(result, out: Path) -> None:
+    from .io import write_csv_atomic
+
+    if len(result) > 3 and result[3] is not None:
+        write_csv_atomic(result[3], out / "head.csv")
+        write_csv_atomic(result[4], out / "injury.csv")
 
 
 def _cmd_simulate(args) -> int:
@@ -158,14 +180,16 @@ def _cmd_simulate(args) -> int:
 
         results = run_coupled_scenarios(args.params, specs, str(args.scenario), log=log)
     else:
-        results = run_scenarios(model, specs, str(args.scenario), log=log)
+        results = run_scenarios(model, specs, str(args.scenario), log=log, head=not args.no_head)
     out = Path(args.out)
     if not is_list:
         write_csv_atomic(results[0][1], out / "trajectory.csv")
+        _write_head(results[0], out)
         print(f"wrote {out / 'trajectory.csv'} ({results[0][2]} solver steps)")
         return 0
-    for name, table, _ in results:
-        write_csv_atomic(table, out / name / "trajectory.csv")
+    for r in results:
+        write_csv_atomic(r[1], out / r[0] / "trajectory.csv")
+        _write_head(r, out / r[0])
     write_csv_atomic(pd.DataFrame({"name": [r[0] for r in results], "solver_steps": [r[2] for r in results]}),
                      out / "runs.csv")
     print(f"wrote {len(results)} trajectories under {out}/<name>/trajectory.csv and {out / 'runs.csv'}")
@@ -255,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress messages")
     s.add_argument("--variant", choices=("kuo20", "mortensen6"), default="kuo20",
                    help="the paper's 20-DOF model (default) or the .osim's 6-DOF coupled model (README)")
+    s.add_argument("--no-head", action="store_true",
+                   help="no head.csv and injury.csv (head kinematics, neck loads, HIC15, BrIC, Nij; README)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("study", help="the paper's study: 40 mild + 20 football impacts, impulses, figures",
