@@ -36,36 +36,46 @@ def _samples(model, sc, opt, t, q, u):
 
 
 def test_head_kinematics_equal_finite_differences_of_the_pose(model, state):
-    """Along q(t + s) = q + s u + s^2/2 q'' (q'' of the model), the skull pose's central differences
-    (h = 1e-4 s, errors O(h^2)) give the angular velocity, mass-centre velocity and acceleration;
-    differences of the angular velocity along u(t + s) = u + s q'' give the angular acceleration."""
+    """Along the path q(t + s) = q + s u + s^2/2 q'' (q'' of the model; u(t + s) = u + s q''),
+    Richardson-extrapolated central differences (h = 1e-5 s and 2h, error O(h^4)) of the skull
+    pose give the angular velocity and mass-centre velocity, and differences of those (computed
+    at the neighbouring states) the angular and linear accelerations."""
     import jax.numpy as jnp
 
     sc, opt, t, q, u = state
     qdd = np.asarray(accelerations(t, State(q=jnp.asarray(q), u=jnp.asarray(u), fiber=jnp.zeros(0)), model, sc,
                                    opt)[0])
     out = _samples(model, sc, opt, t, q, u)
-    h = 1e-4
+    # a random state has q'' of order 1e4-1e5 rad/s^2 (the vertebrae are light): h well below u / q''
+    h = 1e-5
+    path = {s: (t + s, q + s * u + s * s / 2 * qdd, u + s * qdd) for s in (-2 * h, -h, 0.0, h, 2 * h)}
 
     def pose(s):
-        R, c = skull_pose(model, sc, t + s, jnp.asarray(q + s * u + s * s / 2 * qdd))
+        R, c = skull_pose(model, sc, path[s][0], jnp.asarray(path[s][1]))
         return np.asarray(R), np.asarray(c)
 
-    (Rm, cm), (R0, c0), (Rp, cp) = pose(-h), pose(0.0), pose(h)
-    W = (Rp - Rm) / (2 * h) @ R0.T
+    def richardson(f):  # d/ds f at s = 0
+        d1 = (f(h) - f(-h)) / (2 * h)
+        d2 = (f(2 * h) - f(-2 * h)) / (4 * h)
+        return (4 * d1 - d2) / 3
+
+    R0 = pose(0.0)[0]
+    W = richardson(lambda s: pose(s)[0]) @ R0.T
     w_fd = np.array([W[2, 1], W[0, 2], W[1, 0]])
-    v_fd = (cp - cm) / (2 * h)
-    a_fd = (cp - 2 * c0 + cm) / h ** 2
-    om = _samples(model, sc, opt, t - h, q - h * u + h * h / 2 * qdd, u - h * qdd)["omega"]
-    op = _samples(model, sc, opt, t + h, q + h * u + h * h / 2 * qdd, u + h * qdd)["omega"]
-    alpha_fd = (op - om) / (2 * h)
+    v_fd = richardson(lambda s: pose(s)[1])
+    near = {s: _samples(model, sc, opt, *path[s]) for s in (-2 * h, -h, h, 2 * h)}
+    near[0.0] = out
+    alpha_fd = richardson(lambda s: near[s]["omega"])
+    a_fd = richardson(lambda s: near[s]["com_vel"])
     errs = {"omega": (out["omega"], w_fd), "com_vel": (out["com_vel"], v_fd), "com_acc": (out["com_acc"], a_fd),
             "alpha": (out["alpha"], alpha_fd)}
     for k, (exact, fd) in errs.items():
         rel = np.abs(exact - fd).max() / np.abs(exact).max()
         print(f"{k}: |exact| {np.abs(exact).max():.4g}, relative gap to differences {rel:.1e}")
-        assert rel < 1e-4, k  # O(h^2) with h = 1e-4 s
-    assert np.abs(out["com"] - c0).max() < 1e-15
+    for k, (exact, fd) in errs.items():
+        # O(h^4): measured at h = 1e-4 s 1e-8 (velocities) and 8e-6 (accelerations), 16x less per halving
+        assert np.abs(exact - fd).max() < 1e-7 * np.abs(exact).max(), k
+    assert np.abs(out["com"] - pose(0.0)[1]).max() < 1e-15
     # the head frame's vectors are the ground ones seen from the skull
     assert np.abs(out["com_acc_head"] - R0.T @ out["com_acc"]).max() < 1e-12
     assert np.abs(out["omega_head"] - R0.T @ out["omega"]).max() < 1e-12
