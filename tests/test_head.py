@@ -73,7 +73,8 @@ def test_head_kinematics_equal_finite_differences_of_the_pose(model, state):
         rel = np.abs(exact - fd).max() / np.abs(exact).max()
         print(f"{k}: |exact| {np.abs(exact).max():.4g}, relative gap to differences {rel:.1e}")
     for k, (exact, fd) in errs.items():
-        # O(h^4): measured at h = 1e-4 s 1e-8 (velocities) and 8e-6 (accelerations), 16x less per halving
+        # O(h^4): measured 1e-8 (velocities) and 8e-6 (accelerations) at h = 1e-4 s, 1.4e-12 to 1.5e-11 and
+        # 7.4e-10 to 8.3e-10 at h = 1e-5 s
         assert np.abs(exact - fd).max() < 1e-7 * np.abs(exact).max(), k
     assert np.abs(out["com"] - pose(0.0)[1]).max() < 1e-15
     # the head frame's vectors are the ground ones seen from the skull
