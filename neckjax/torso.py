@@ -12,6 +12,11 @@ samples ``t`` and zero outside them (the motion goes on at constant rate before 
 after the last sample). Given accelerations, the cubic is their exact double integral (from the
 initial rates); given displacements or angles, it is their natural cubic spline.
 
+A sled test's channels can be given as such (``build_torso_motion``): a sled pulse
+(``sled_acceleration``) with the displacement relative to the sled, in the test's axes and units
+(``axes``, ``units``); readings no torso makes (a pulse counted twice, mm read as m, degrees as
+radians) are refused.
+
 The dynamics run in the torso's frame: gravity and ground-frame loads are rotated into it, and
 the torso's spatial velocity and acceleration enter the articulated-body algorithm as those of
 its root (Featherstone's moving base), so the coordinates ``q`` stay relative to the torso.
