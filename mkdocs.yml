@@ -17,10 +17,13 @@ nav:
   - The study: study.md
   - Fitting: fitting.md
   - Sensitivity: sensitivity.md
+  - Head kinematics and injury metrics: head-kinematics.md
+  - Validation against volunteers (NBDL): validation-nbdl.md
   - Sweeps and scaling: sweeps.md
   - OpenSim round trip: opensim.md
   - Solver and gradients: solver.md
   - Checks: checks.md
+  - Bad inputs and faults: bad-inputs.md
   - Benchmarks: benchmarks.md
   - Python: python.md
   - API reference: api.md

@@ -18,7 +18,7 @@ USER_ERRORS = (ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryEr
 
 # Modules that add a command: each defines ``add_parser(subparsers)`` (which sets ``func``) and
 # keeps its heavy imports inside the command function, so that ``--help`` stays fast.
-COMMAND_MODULES: tuple[str, ...] = ("sweep", "fit", "sensitivity", "export_osim")
+COMMAND_MODULES: tuple[str, ...] = ("sweep", "fit", "sensitivity", "export_osim", "validate")
 
 
 class CommandError(Exception):
@@ -104,8 +104,10 @@ def trajectory_table(names, ts, q, u):
     return pd.DataFrame(data)
 
 
-def run_scenarios(model, specs, where, log=print, ranges=None):
-    """Validate and run scenario dicts, batched by static options; returns [(name, table, steps, warning)].
+def run_scenarios(model, specs, where, log=print, ranges=None, head=False):
+    """Validate and run scenario dicts, batched by static options; returns
+    [(name, table, steps, warning, head table, injury table)] (the last two None without ``head``
+    and for a free torso; :mod:`neckjax.head`).
 
     ``ranges``: (n_dof, 2) coordinate ranges (:func:`neckjax.io.coordinate_ranges`); a run whose
     coordinates leave them gets a warning ('' otherwise). Raises CommandError naming the run when
@@ -157,8 +159,27 @@ def run_scenarios(model, specs, where, log=print, ranges=None):
             warning = range_warning(np.asarray(traj.q[j]), model.topology.coordinate_names, ranges)
             if warning:  # (also with --quiet: a result to read with care)
                 print(f"warning: run {names[k]!r}: {warning}", file=sys.stderr)
-            out[k] = (names[k], table, int(traj.num_steps[j]), warning)
+            tables = _head_tables(built[k][3], built[k][1], opt, traj, j) if head else (None, None)
+            out[k] = (names[k], table, int(traj.num_steps[j]), warning) + tables
     return out
+
+
+def _head_tables(model, scenario, opt, traj, j):
+    """(head.csv, injury.csv) tables of run ``j`` of a batch; (None, None) for a free torso."""
+    from .head import head_samples, head_table, injury_table
+
+    if opt.free_torso:
+        return None, None
+    s = head_samples(model, scenario, opt, traj.ts[j], traj.q[j], traj.u[j], traj.fiber[j])
+    return head_table(traj.ts[j], s), injury_table(traj.ts[j], s)
+
+
+def _write_head(result, out: Path) -> None:
+    from .io import write_csv_atomic
+
+    if len(result) > 4 and result[4] is not None:  # (the coupled variant has none)
+        write_csv_atomic(result[4], out / "head.csv")
+        write_csv_atomic(result[5], out / "injury.csv")
 
 
 def _cmd_simulate(args) -> int:
@@ -186,16 +207,18 @@ def _cmd_simulate(args) -> int:
     else:
         from .io import coordinate_ranges
 
-        results = run_scenarios(model, specs, str(args.scenario), log=log,
+        results = run_scenarios(model, specs, str(args.scenario), log=log, head=not args.no_head,
                                 ranges=coordinate_ranges(args.params, model.topology.coordinate_names))
     out = Path(args.out)
     try:
         tmp = od.staging()
         if not is_list:
             write_csv_atomic(results[0][1], tmp / "trajectory.csv")
+            _write_head(results[0], tmp)
         else:
             for r in results:
                 write_csv_atomic(r[1], tmp / r[0] / "trajectory.csv")
+                _write_head(r, tmp / r[0])
             write_csv_atomic(pd.DataFrame({"name": [r[0] for r in results], "solver_steps": [r[2] for r in results],
                                            "warning": [r[3] if len(r) > 3 else "" for r in results]}),
                              tmp / "runs.csv")
@@ -307,6 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--variant", choices=("kuo20", "mortensen6"), default="kuo20",
                    help="the paper's 20-DOF model (default) or the .osim's 6-DOF coupled model (README)")
     add_force_argument(s)
+    s.add_argument("--no-head", action="store_true",
+                   help="no head.csv and injury.csv (head kinematics, neck loads, HIC15, BrIC, Nij)")
     s.set_defaults(func=_cmd_simulate)
 
     s = sub.add_parser("study", help="the paper's study: 40 mild + 20 football impacts, impulses, figures",
