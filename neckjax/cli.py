@@ -213,7 +213,7 @@ def _cmd_study(args) -> int:
     opts = Options(muscles=args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e)
     try:
         results = run_study(model, cohort, opts, strength_reference=args.strength_reference, log=log,
-                            moment_arms=args.moment_arms)
+                            moment_arms=args.moment_arms, planar=args.out_of_plane == "locked")
     except RuntimeError as e:
         raise CommandError(f"{e}; nothing written") from None
     write_study(results, cohort, args.out, log=log)
@@ -275,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="eq. 10's dl/dtheta for a rotation of the head carried rigidly by the neck about T1-C7 "
                         "(default: moments about that point, impulses close on the head-neck angular momentum) "
                         "or along the simulated motion (README: 'Moment arms')")
+    s.add_argument("--out-of-plane", choices=("locked", "free"), default="locked",
+                   help="locked (default, as the paper): every run moves in its plane only, the other coordinates "
+                        "of every level held at their initial value; free: every coordinate free (3-D runs)")
     s.add_argument("--precision", choices=("float64", "float32"), default="float64")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=_cmd_study)

@@ -32,6 +32,8 @@ HEAD_NECK_MASS_FRACTION = {"F": 0.0668, "M": 0.0694}
 # Coordinates in the plane of each run type (sagittal: rotations about z; coronal: about x).
 SAGITTAL = ("pitch2", "aux7jnt_r3", "aux6jnt_r3", "aux5jnt_r3", "aux4jnt_r3", "aux3jnt_r3", "aux1jnt_r3")
 CORONAL = ("roll2", "aux7jnt_r1", "aux6jnt_r1", "aux5jnt_r1", "aux4jnt_r1", "aux3jnt_r1")
+# The free coordinates of a planar run of each direction (neckjax.study.free_mask); the others are locked.
+PLANE_COORDINATES = {"extension": SAGITTAL, "lateral": CORONAL}
 PAPER_BASELINE_STRENGTH = {"flexion": 69.3, "lateral": 28.6}  # N, Kuo et al. (Methods)
 SCM_ACTIVATION = {"relaxed": 0.2, "cocontracted": 0.8}
 MIN_ACTIVATION = 0.01  # the .osim's minimum activation

@@ -3,8 +3,8 @@
 ``run_study(cohort)`` builds, for every subject of a cohort, the subject-specific model, the
 relaxed and cocontracted activation sets, the four mild impacts (sagittal extension and coronal
 lateral flexion x relaxed and cocontracted; 30 ms zero-force pre-load, then 300 ms) and the two
-football impacts (15 ms half-sine, 2000 N peak at the head mass centre, cocontracted), integrates
-every run as one queue per local device on a few vmapped lanes (the dearest first), and analyses
+football impacts (15 ms half-sine, 2000 N peak at the head mass centre, cocontracted), restricts
+every run to its plane by default (as the paper; :func:`free_mask`), integrates every run as one queue per local device on a few vmapped lanes (the dearest first), and analyses
 every run (:mod:`neckjax.analysis`).
 """
 
@@ -60,12 +60,21 @@ def _direction_vector(direction: str, dominant: str) -> tuple[np.ndarray, float]
     return np.array([0.0, 0.0, 1.0]), 1.0
 
 
-def _free_mask(model: Model, direction: str) -> np.ndarray:
+def free_mask(model: Model, direction: str, planar: bool = True) -> np.ndarray:
+    """1 for the coordinates a run of ``direction`` integrates, 0 for those held at their initial value.
+
+    ``planar`` (the paper: "motion was restricted to the primary motion plane"): only the
+    coordinates of the run's plane are free, :data:`neckjax.cohort.PLANE_COORDINATES` (extension:
+    the rotations about z, lateral: about x); every other coordinate of every level is locked.
+    ``planar=False``: every coordinate is free (3-D runs).
+    """
     t = model.topology
-    if direction == "extension":  # the paper: symmetry keeps sagittal runs planar
+    if direction not in C.PLANE_COORDINATES:
+        raise ValueError(f"direction must be one of {sorted(C.PLANE_COORDINATES)}, got {direction!r}")
+    if not planar:
         return np.ones(t.n_dof)
     free = np.zeros(t.n_dof)
-    free[[t.coordinate_index(c) for c in C.CORONAL]] = 1.0
+    free[[t.coordinate_index(c) for c in C.PLANE_COORDINATES[direction]]] = 1.0
     return free
 
 
@@ -83,8 +92,10 @@ def football_load(direction_vec, n=61):
     return t, f[:, None] * direction_vec[None, :]
 
 
-def build_runs(base: Model, cohort: Cohort, strength_reference: str = "paper", log=print):
+def build_runs(base: Model, cohort: Cohort, strength_reference: str = "paper", log=print, planar: bool = True):
     """Subject models, activation sets and loads of every run of the study (no simulation).
+
+    ``planar``: runs restricted to their plane (default, as the paper) or free in 3-D (:func:`free_mask`).
 
     ``strength_reference``: "paper" scales F0 by subject strength / the paper's baseline (69.3 N
     flexion, 28.6 N lateral) — the paper's calibration of this model; "model" by subject strength
@@ -114,7 +125,7 @@ def build_runs(base: Model, cohort: Cohort, strength_reference: str = "paper", l
             for cond, st, lt, lf in conds:
                 runs.append(Run(subject=row.subject, condition=cond, direction=direction, state=st, sign=sign,
                                 scale={"F0": s_F}, activation=sols[st].activation, load_t=lt, load_force=lf,
-                                free=_free_mask(base, direction), residual=float(np.abs(sols[st].residual).max())))
+                                free=free_mask(base, direction, planar), residual=float(np.abs(sols[st].residual).max())))
                 models.append(m)
         log(f"  {row.subject}: neck {row.neck_length_m * 1e3:.0f} mm (x{row.neck_length_m / L0:.3f}), "
             f"strength x{row.strength_flexion_N / baseline['flexion']:.2f} / x{row.strength_lateral_N / baseline['lateral']:.2f}")
@@ -162,19 +173,20 @@ def _integrate(models, scenarios, options, runs, devices=None):
 
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
-              log=print, moment_arms: str = "rigid"):
+              log=print, moment_arms: str = "rigid", planar: bool = True):
     """Build, integrate (a queue on vmapped lanes per local device) and analyse the whole study. Returns a dict of
     results.
-    ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.analyse_run`)."""
+    ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.analyse_run`).
+    ``planar``: every run restricted to its plane (default, as the paper) or free in 3-D (:func:`free_mask`)."""
     if moment_arms not in A.MOMENT_ARMS:
         raise ValueError(f"moment_arms must be one of {A.MOMENT_ARMS}, got {moment_arms!r}")
     t0 = time.perf_counter()
     options = options or Options(muscles="rigid")
     log(f"building {len(cohort.subjects)} subject models and activation sets...")
-    runs, models, activations = build_runs(base, cohort, strength_reference, log=log)
+    runs, models, activations = build_runs(base, cohort, strength_reference, log=log, planar=planar)
     t_build = time.perf_counter() - t0
     log(f"integrating {len(runs)} runs on {len(jax.local_devices())} device(s), queued dearest first "
-        f"({options.muscles} muscles, 80 ligaments)...")
+        f"({options.muscles} muscles, 80 ligaments, {'planar' if planar else 'free 3-D'} runs)...")
     sc = scenarios(base, runs)
     mstack = stack([scale_model(m, {}) for m in models])
     t1 = time.perf_counter()
@@ -197,6 +209,7 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     results["timing_s"] = {"build": t_build, "simulate": t_sim, "analyse": t_an}
     results["options"] = dataclasses.asdict(options)
     results["moment_arms"] = moment_arms
+    results["planar"] = planar
     results["models"], results["scenarios"], results["trajectory"] = mstack, sc, traj
     return results
 
@@ -298,7 +311,7 @@ def write_study(results: dict, cohort: Cohort, out, log=print):
                                tmp / "fig3_football.png", first, FOOTBALL_CONDITIONS, synthetic, by="type")
         meta = {"neckjax": __version__, "cohort": cohort.metadata, "options": results["options"],
                 "timing_s": results["timing_s"], "runs": len(results["runs"]),
-                "moment_arms": results.get("moment_arms", "rigid"),
+                "moment_arms": results.get("moment_arms", "rigid"), "planar": results.get("planar", True),
                 "moment_reference": "T1-C7 joint centre (auxt1jnt), fixed in ground"}
         (tmp / "study.json").write_text(json.dumps(meta, indent=1, default=str) + "\n")
         shares = summary[summary["phase"].isin(["acceleration", "deceleration"])

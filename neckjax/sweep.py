@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 SPEC_KEYS = {"scale", "cohort", "subjects", "conditions", "scenarios", "t_end", "output_dt", "muscles",
-             "strength_reference", "solver", "chunk", "lanes", "precision", "impulses"}
+             "strength_reference", "solver", "chunk", "lanes", "precision", "impulses", "planar"}
 SHARE_PHASES = ("acceleration", "deceleration")
 SHARE_CONTRIBUTORS = ("active_muscle", "passive_muscle", "ligament", "gravity")
 PEAK_COLUMNS = ("peak_angle_z_rad", "peak_angle_x_rad", "peak_omega_rad_s", "peak_alpha_rad_s2", "peak_acc_m_s2")
@@ -71,7 +71,7 @@ def check_spec(spec: dict, where: str = "sweep spec") -> None:
     if ("scenarios" in spec) == ("cohort" in spec):
         raise ValueError(f"{where}: give either \"cohort\" (with optional subjects, conditions) or \"scenarios\"")
     if "scenarios" in spec:
-        for k in ("subjects", "conditions", "strength_reference", "muscles", "t_end", "output_dt"):
+        for k in ("subjects", "conditions", "strength_reference", "muscles", "t_end", "output_dt", "planar"):
             if k in spec:
                 raise ValueError(f"{where}: {k!r} belongs to cohort sweeps; scenarios carry their own")
         sc = spec["scenarios"]
@@ -88,6 +88,8 @@ def check_spec(spec: dict, where: str = "sweep spec") -> None:
         raise ValueError(f"{where}: lanes must be a positive integer or \"auto\", got {lanes!r}")
     if not isinstance(spec.get("impulses", True), bool):
         raise ValueError(f"{where}: impulses must be true or false")
+    if not isinstance(spec.get("planar", True), bool):
+        raise ValueError(f"{where}: planar must be true or false")
 
 
 def scale_points(spec_scale, where: str = "sweep spec") -> list[dict]:
@@ -253,7 +255,7 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
         cohort_sub = Cohort(subjects=sub.reset_index(drop=True), forces=cohort.forces, kinematics=cohort.kinematics,
                             metadata=cohort.metadata, path=cohort.path) if len(sub) != len(cohort.subjects) else cohort
         study_runs, models, _ = S.build_runs(base, cohort_sub, spec.get("strength_reference", "paper"),
-                                             log=lambda *a: None)
+                                             log=lambda *a: None, planar=spec.get("planar", True))
         keep = [k for k, r in enumerate(study_runs) if r.condition in conditions]
         order = sorted(keep, key=lambda k: (subjects.index(study_runs[k].subject),
                                             conditions.index(study_runs[k].condition)))

@@ -171,3 +171,25 @@ def test_bad_cohort_stops_before_simulating(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "SYN03_lateral_relaxed.csv" in err and "row" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_runs_stay_in_their_plane(one_subject, model):
+    """Must show: in the default (planar) study every coordinate outside a run's plane stays exactly
+    at its initial value, and its speed exactly 0, at every output sample; the in-plane ones move."""
+    from neckjax.study import free_mask
+
+    coh, res = one_subject
+    traj, sc = res["trajectory"], res["scenarios"]
+    for k, run in enumerate(res["runs"]):
+        free = free_mask(model, run.direction)
+        assert np.array_equal(np.asarray(sc.free[k]), free)
+        locked = free == 0
+        q, u = np.asarray(traj.q[k]), np.asarray(traj.u[k])
+        assert locked.sum() == model.topology.n_dof - len(C.PLANE_COORDINATES[run.direction])
+        assert np.array_equal(q[:, locked], np.broadcast_to(np.asarray(sc.q0[k])[locked], q[:, locked].shape))
+        assert np.all(u[:, locked] == 0.0)
+        assert np.abs(q[:, ~locked]).max() > 1e-3  # the run does move in its plane
+    # the free 3-D option frees every coordinate
+    assert np.all(free_mask(model, "extension", planar=False) == 1.0)
+    with pytest.raises(ValueError):
+        free_mask(model, "axial")

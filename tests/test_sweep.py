@@ -277,3 +277,20 @@ def test_kept_plan_is_the_built_plan(model, tmp_path):
         assert W.remembered_steps("abc") == {(0, 1): 1200, (2, 0): 40}
     finally:
         jax.config.update("jax_compilation_cache_dir", was)
+
+
+def test_cohort_sweep_extension_runs_are_planar(model, tmp_path):
+    """Must show: a sweep of the default cohort reports peak_angle_x_rad = 0 (exactly) for every
+    extension run; with "planar": false the same runs leave the sagittal plane. The first 70 ms
+    (the pre-load and the rise of the rig force) keep it cheap: the locking holds from the first step."""
+    spec = {"cohort": "default", "conditions": ["extension_relaxed", "extension_cocontracted", "football_extension"],
+            "t_end": 0.07, "output_dt": 0.002, "impulses": False, "lanes": 8}
+    W.run_sweep(model, spec, tmp_path / "planar", log=lambda *a: None)
+    a = pd.read_csv(tmp_path / "planar" / "results.csv", comment="#")
+    assert len(a) == 30 and (a["status"] == 0).all()
+    assert (a["peak_angle_x_rad"] == 0.0).all()
+    assert (a["peak_angle_z_rad"] > 1e-5).all()  # they do move in the plane
+    W.run_sweep(model, dict(spec, planar=False), tmp_path / "free", log=lambda *a: None)
+    b = pd.read_csv(tmp_path / "free" / "results.csv", comment="#")
+    print("free 3-D runs: peak_angle_x_rad", b["peak_angle_x_rad"].min(), "-", b["peak_angle_x_rad"].max())
+    assert (b["peak_angle_x_rad"] > 0.0).all()
