@@ -27,9 +27,12 @@ Drop rig (one trial; SI; positions downwards for the plates, along the pull for 
     head: m_h x'' = T - k_n x - c_n x', m_h = head-neck mass fraction (de Leva 1996) * m_i,
         k_n = a * S_i / delta_ref (activation a: 0.227 relaxed, 0.790 cocontracted, the paper's SCM
         EMG), c_n = 2 zeta sqrt(k_n m_h).
-The stand takes most of the plates' 13.3 N.s of momentum; without it the whole momentum and the
-plates' 49 N weight would pass to the head (peaks of hundreds of newtons and a sustained pull),
-which contradicts the paper's mild loads "of the order of" isometric strength.
+The strap (strap + headgear) and the stand are stiff enough that the plates' collision reaches the
+head as a pulse of 20-25 ms (about 540 N peak, 7.5 N.s; the stand takes the rest of the plates'
+13.3 N.s and their weight): their stiffnesses are chosen so that the study's mild runs give peak
+head kinematics in the range of the mild impacts of Reynier et al. 2020 (peak resultant linear
+acceleration 12.1 +- 1.8 g, angular velocity 6.8-7.3 rad/s), and every run accelerates and then
+decelerates within the study's window (cohorts/README.md compares the two).
 """
 
 from __future__ import annotations
@@ -70,14 +73,15 @@ TRUNCATE_SD = 2.0
 N_PER_SEX = 5
 
 # --- the drop rig (the paper's masses, height, sampling; the rest chosen, see module doc) ----
-# The stand sets the rise (contact to peak ~25-30 ms); the strap + headgear stiffness sets the
-# peak, ~65 N, near the cohort-average flexion strength (~63 N); the cushion makes the plates'
-# collision last a few ms without a rebound.
+# The strap + headgear stiffness sets the peak (~540 N) and the rise (contact to peak ~12 ms), the
+# stand how much of the plates' momentum reaches the head (~7.5 N.s of 13.3 N.s); together they put
+# the study's peak head kinematics in the range of Reynier et al. 2020 (cohorts/README.md). The
+# cushion makes the plates' collision last a few ms without a rebound.
 RIG = {
     "impact_plate_kg": 3.0, "load_plate_kg": 2.0, "drop_height_m": 1.0,
     "cushion_N_per_m": 5.0e4, "cushion_Ns_per_m": 300.0,
-    "stand_N_per_m": 1800.0, "stand_Ns_per_m": 90.0,
-    "strap_N_per_m": 1000.0, "strap_Ns_per_m": 15.0,
+    "stand_N_per_m": 30000.0, "stand_Ns_per_m": 90.0,
+    "strap_N_per_m": 35000.0, "strap_Ns_per_m": 15.0,
     "neck_reference_displacement_m": 0.01, "neck_damping_ratio": 0.3,
 }
 TRIALS = 6
@@ -236,8 +240,10 @@ def _description(seed: int) -> str:
         "from stature in the model's proportion, isometric neck moments from Fice et al. 2014 (women "
         "/1.225), converted to forces at the head by scaling the paper's baseline 69.3 N / 28.6 N. "
         "Force histories from a mass-spring-damper model of the paper's drop rig (3 kg plate dropped "
-        "1 m onto a cushioned 2 kg load plate on a padded stand, strap to the head, head on a neck "
-        "spring whose stiffness scales with strength and activation), integrated with scipy; six "
+        "1 m onto a cushioned 2 kg load plate on a stiff stand, stiff strap to the head, head on a neck "
+        "spring whose stiffness scales with strength and activation; rig stiffnesses chosen so that "
+        "the study's mild runs fall in the head-kinematics range of Reynier et al. 2020), integrated "
+        "with scipy; six "
         "trials per condition with small parameter scatter, 0.3 N meter noise and unsynchronised "
         "1500 Hz sampling, each aligned at its 50 N trigger (80 ms pre, 720 ms post) and averaged. "
         "No kinematics: there is no honest way to make them."
@@ -294,8 +300,9 @@ def _peak_table(subjects: pd.DataFrame, forces: dict) -> list[str]:
     return lines
 
 
-def generate(seed: int, figure: bool = True) -> dict[str, str | bytes]:
-    """All files of the synthetic cohort, ``relative path -> content``, computed in memory."""
+def generate(seed: int, figure: bool = True, out: str | Path = "cohorts/default") -> dict[str, str | bytes]:
+    """All files of the synthetic cohort, ``relative path -> content``, computed in memory.
+    ``out``: where it is written (only recorded in the command that regenerates it)."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))
@@ -321,7 +328,7 @@ def generate(seed: int, figure: bool = True) -> dict[str, str | bytes]:
         "description": _description(seed),
         "sources": _sources(),
         "generator": {
-            "command": f"{COMMAND} --out cohorts/default --seed {seed}", "seed": int(seed),
+            "command": f"{COMMAND} --out {Path(out).as_posix()} --seed {seed}", "seed": int(seed),
             "trials_per_condition": TRIALS, "trigger_N": TRIGGER_N, "sample_rate_Hz": SAMPLE_RATE_HZ,
             "pre_trigger_s": PRE_SAMPLES / SAMPLE_RATE_HZ, "post_trigger_s": POST_SAMPLES / SAMPLE_RATE_HZ,
             "rig": RIG, "trial_relative_sd": TRIAL_SD, "meter_noise_N": NOISE_N,
@@ -341,8 +348,10 @@ def generate(seed: int, figure: bool = True) -> dict[str, str | bytes]:
         "can run end to end without the paper's data (which are not available here). Do not report its",
         "results as results about people.", "",
         _description(seed), "",
-        "Regenerate it with `" + meta["generator"]["command"] + "`; the method, the distributions and",
-        "their sources are in [../README.md](../README.md) and in `cohort.json`.", "",
+        "Regenerate it with `" + meta["generator"]["command"] + "`; the method, the distributions,",
+        "their sources and the comparison of the study's head kinematics with the mild impacts of",
+        "Reynier et al. 2020 are in the cohorts README (`cohorts/README.md` of the repository) and in",
+        "`cohort.json`.", "",
         "Peak forces of the averaged histories:", "", *_peak_table(subjects, forces), "",
         "`forces.png` shows all 40 histories.", "",
     ])
@@ -427,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         check_out(args.out)  # before the work, not only after it
-        files = generate(args.seed, figure=not args.no_figure)
+        files = generate(args.seed, figure=not args.no_figure, out=args.out)
         write_cohort(args.out, files)
     except (ValueError, OSError) as e:
         print(f"{COMMAND}: error: {e}", file=sys.stderr)

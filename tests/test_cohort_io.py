@@ -25,7 +25,7 @@ def regenerated(tmp_path_factory):
     seed = json.loads((default_cohort_dir() / "cohort.json").read_text())["generator"]["seed"]
     out = tmp_path_factory.mktemp("regen") / "cohort"
     assert sc.main(["--out", str(out), "--seed", str(seed), "--no-figure"]) == 0
-    return seed, out, sc.generate(seed, figure=False)
+    return seed, out, sc.generate(seed, figure=False, out=out)
 
 
 # --- the embedded default cohort -----------------------------------------------------------
@@ -65,22 +65,24 @@ def test_default_cohort_sampling(default):
         assert f[t < -0.02].max() < 2.0
 
 
-def test_default_cohort_peaks_of_the_order_of_strength(default):
-    """Stated check: every peak lies between 0.5 and 5 times the subject's strength for the loaded
-    direction (flexion strength for extension, lateral strength for lateral), extension peaks
-    within 0.7-1.6 x flexion strength, and every peak above the rig's 50 N trigger."""
-    sub = default.subjects.set_index("subject")
+def test_default_cohort_pulses_are_mild_impacts(default):
+    """Stated rule of the generator (cohorts/README.md): the rig delivers one short pulse: peak
+    400-700 N, 5-20 ms from contact (> 2 N) to the peak, within the study's window (to 250 ms
+    after the trigger) the force below 10 % of its peak from 40 ms after contact on and below 2 N
+    from 100 ms after contact on, and an impulse of 6-9 N s there (Reynier et al. 2020's impactor
+    carried 7.4 N s). (The rig model's plates re-load the strap later, ~280 ms and ~600 ms after
+    the trigger, outside the window.)"""
     for (s, c), a in default.forces.items():
-        peak = a[:, 1].max()
-        strength = sub.loc[s, "strength_flexion_N" if c.startswith("extension") else "strength_lateral_N"]
-        assert 0.5 <= peak / strength <= 5.0, (s, c, peak, strength)
-        if c.startswith("extension"):
-            assert 0.7 <= peak / strength <= 1.6, (s, c, peak, strength)
-        assert peak > 50.0
-        # a few tens of ms from contact to peak
-        t = a[:, 0]
-        onset = t[np.argmax(a[:, 1] > 2.0)]
-        assert 0.010 <= t[np.argmax(a[:, 1])] - onset <= 0.060
+        keep = a[:, 0] <= 0.25
+        t, f = a[keep, 0], a[keep, 1]
+        peak = f.max()
+        assert 400.0 <= peak <= 700.0, (s, c, peak)
+        onset = t[np.argmax(f > 2.0)]
+        assert 0.005 <= t[np.argmax(f)] - onset <= 0.020, (s, c)
+        assert f[t > onset + 0.040].max() < 0.1 * peak, (s, c)
+        assert f[t > onset + 0.100].max() < 2.0, (s, c)
+        impulse = np.trapezoid(f, t)
+        assert 6.0 <= impulse <= 9.0, (s, c, impulse)
 
 
 def test_default_subjects_within_their_distributions(default):
@@ -124,6 +126,8 @@ def test_generator_is_deterministic(regenerated):
 def test_generator_reproduces_the_committed_cohort(regenerated):
     _, out, files = regenerated
     root = default_cohort_dir()
+    # the regenerated copy records its own output directory in the command; the committed one its own
+    recorded = json.loads((root / "cohort.json").read_text())["generator"]["command"].split("--out ")[1].split(" ")[0]
     assert set(files) == {str(p.relative_to(root)) for p in root.rglob("*")
                           if p.is_file() and p.name != "forces.png"}
     for rel in files:
@@ -135,7 +139,7 @@ def test_generator_reproduces_the_committed_cohort(regenerated):
             assert np.allclose(a[num], b[num], atol=2e-3), rel
             assert a.drop(columns=num).equals(b.drop(columns=num)), rel
         else:
-            assert (root / rel).read_text() == (out / rel).read_text(), rel
+            assert (root / rel).read_text() == (out / rel).read_text().replace(out.as_posix(), recorded), rel
 
 
 def test_generator_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
