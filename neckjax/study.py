@@ -160,7 +160,7 @@ TYPICAL_STEPS = {"extension_relaxed": 2600, "extension_cocontracted": 4500, "lat
                  "lateral_cocontracted": 1300, "football_extension": 12000, "football_lateral": 12000}
 
 
-def _integrate(models, scenarios, options, runs, devices=None):
+def _integrate(models, scenarios, options, runs, devices=None, lanes=None):
     """Every run, as one queue per local device on 8 vmapped lanes (CPU), the dearest first and the
     devices given equal work by the typical steps of each condition (the football impacts need
     several times the steps of the mild ones); a run's result depends on the lane width only
@@ -168,16 +168,17 @@ def _integrate(models, scenarios, options, runs, devices=None):
     from .sweep import integrate_lanes
 
     out = integrate_lanes(models, scenarios, options, keys=[r.condition for r in runs],
-                          costs=[TYPICAL_STEPS.get(r.condition) for r in runs], devices=devices)
+                          costs=[TYPICAL_STEPS.get(r.condition) for r in runs], devices=devices, lanes=lanes)
     return Trajectory(**out)
 
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
-              log=print, moment_arms: str = "rigid", planar: bool = True):
+              log=print, moment_arms: str = "rigid", planar: bool = True, lanes: int | None = None):
     """Build, integrate (a queue on vmapped lanes per local device) and analyse the whole study. Returns a dict of
     results.
     ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.analyse_run`).
-    ``planar``: every run restricted to its plane (default, as the paper) or free in 3-D (:func:`free_mask`)."""
+    ``planar``: every run restricted to its plane (default, as the paper) or free in 3-D (:func:`free_mask`).
+    ``lanes``: width of the vmapped solve (default: 8 on CPU, :data:`neckjax.sweep.AUTO_LANES`)."""
     if moment_arms not in A.MOMENT_ARMS:
         raise ValueError(f"moment_arms must be one of {A.MOMENT_ARMS}, got {moment_arms!r}")
     t0 = time.perf_counter()
@@ -190,7 +191,7 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     sc = scenarios(base, runs)
     mstack = stack([scale_model(m, {}) for m in models])
     t1 = time.perf_counter()
-    traj = _integrate(mstack, sc, options, runs)
+    traj = _integrate(mstack, sc, options, runs, lanes=lanes)
     t_sim = time.perf_counter() - t1
     failed = [f"{r.subject}/{r.condition}" for r, code in zip(runs, traj.result) if code != 0]
     if failed:

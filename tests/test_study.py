@@ -193,3 +193,71 @@ def test_runs_stay_in_their_plane(one_subject, model):
     assert np.all(free_mask(model, "extension", planar=False) == 1.0)
     with pytest.raises(ValueError):
         free_mask(model, "axial")
+
+
+def _phase_bounds_ok(res):
+    """(subject, condition) of every run whose acceleration or deceleration phase is empty or not
+    over before the end of the window (the run's last sample)."""
+    bad = []
+    n = len(res["t"])
+    for run, r in zip(res["runs"], res["per_run"]):
+        (a0, a1), (d0, d1) = r["phases"]["acceleration"], r["phases"]["deceleration"]
+        if not (a1 > a0 and d1 > d0 and a1 < n - 1):
+            bad.append((run.subject, run.condition, r["phases"]))
+    return bad
+
+
+def test_every_run_accelerates_and_decelerates(one_subject):
+    """Must show (first subject here; every subject in the slow test below): every run of the
+    default study has a non-empty acceleration phase that ends inside the window and a non-empty
+    deceleration phase after it."""
+    coh, res = one_subject
+    assert _phase_bounds_ok(res) == []
+
+
+@pytest.mark.slow  # the whole default study: 60 runs (~1-2 min on two cores)
+def test_every_run_of_the_default_study_accelerates_and_decelerates(model):
+    res = run_study(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
+    assert len(res["runs"]) == 60
+    assert _phase_bounds_ok(res) == []
+
+
+def _share_table(res):
+    """Impulse shares (percentage points of the run's external impulse) of every run, phase
+    (acceleration, deceleration) and contributor."""
+    imp = res["impulses"]
+    imp = imp[imp["phase"].isin(["acceleration", "deceleration"]) & (imp["contributor"] != "external")]
+    return imp.set_index(["subject", "condition", "phase", "contributor"])["normalized"] * 100.0
+
+
+def _rounding_check(model, cohort, base):
+    """Shares of ``base`` (rtol 1e-6, 8 lanes) against rtol 1e-8 (8 lanes) and against 2 lanes
+    (rtol 1e-6): the largest move per condition, in percentage points."""
+    from neckjax.simulate import Options
+
+    ref = _share_table(base)
+    moves = {}
+    for name, kw in (("rtol 1e-8", dict(options=Options(muscles="rigid", rtol=1e-8, atol=1e-10, max_steps=200_000))),
+                     ("2 lanes", dict(lanes=2))):
+        other = _share_table(run_study(model, cohort, log=lambda *a: None, **kw))
+        d = (other - ref).abs()
+        moves[name] = d.groupby(level="condition").max()
+        print(name, "largest share move per condition (points):", moves[name].round(4).to_dict())
+    return moves
+
+
+def test_impulse_shares_do_not_depend_on_rounding(model, one_subject):
+    """Must show (first subject here, every subject in the slow test below): the impulse shares
+    move by less than 0.2 percentage points between rtol 1e-6 and 1e-8 and between lane widths
+    8 and 2 (which round differently, README 'sweep'), in every condition. Two more studies of one
+    subject: the dearest test of this module."""
+    coh, res = one_subject
+    for name, d in _rounding_check(model, coh, res).items():
+        assert len(d) == 6 and (d < 0.2).all(), (name, d.to_dict())
+
+
+@pytest.mark.slow  # three whole default studies (~5 min on two cores)
+def test_impulse_shares_of_every_subject_do_not_depend_on_rounding(model):
+    coh = read_cohort(default_cohort_dir())
+    for name, d in _rounding_check(model, coh, run_study(model, coh, log=lambda *a: None)).items():
+        assert len(d) == 6 and (d < 0.2).all(), (name, d.to_dict())
