@@ -32,6 +32,7 @@ from neckjax.cohort_io import Cohort, default_cohort_dir, read_cohort
 from neckjax.model import load_model
 
 
+@eqx.filter_jit
 def linearise(model, scenario, options):
     n = model.topology.n_dof
     t0 = jnp.asarray(0.0, scenario.q0.dtype)
@@ -42,9 +43,10 @@ def linearise(model, scenario, options):
         return jnp.concatenate([d.q, d.u])
 
     x0 = jnp.concatenate([scenario.q0, scenario.u0])
-    return np.asarray(jax.jacfwd(f)(x0)), np.asarray(f(x0))
+    return jax.jacfwd(f)(x0), f(x0)
 
 
+@eqx.filter_jit
 def parts_stiffness(model, scenario, options, v):
     """v . d tau_e / dq . v for every muscle, every ligament and gravity (the load is zero)."""
     top = model.topology
@@ -63,7 +65,7 @@ def parts_stiffness(model, scenario, options, v):
     ones = lambda k: jnp.ones(k, scenario.q0.dtype)  # noqa: E731
     g = jax.grad(second, argnums=(0, 1, 2))(ones(len(top.muscle_names)), ones(len(top.ligament_names)),
                                             jnp.asarray(1.0, scenario.q0.dtype))
-    return [np.asarray(x) for x in g]
+    return g
 
 
 def main():
@@ -84,11 +86,12 @@ def main():
     print(f"Subject {a.subject} ({'SYNTHETIC ' if coh.metadata.get('synthetic') else ''}cohort), rigid tendons, "
           "every coordinate free, linearised at the initial state (neutral posture, at rest, no load).\n")
     print("| condition | out-of-plane coordinates | unstable eigenvalues (1/s) | e-folding time (ms) | growth by 300 ms "
-          "| coupling in->out / in->in | out-of-plane qdd at t=0 (rad/s^2) | drivers of the fastest mode (share of lambda^2) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| coupling in->out / in->in | out-of-plane qdd at t=0 (rad/s^2) | asymmetry drift at 300 ms (rad) "
+          "| atol seed grown by 300 ms (rad) | drivers of the fastest mode (share of lambda^2) |")
+    print("|---|---|---|---|---|---|---|---|---|---|", flush=True)
     for k, run in enumerate(runs):
         m, sc = models[k], jax.tree.map(lambda x, k=k: x[k], scs)
-        A, f0 = linearise(m, sc, opts)
+        A, f0 = (np.asarray(x) for x in linearise(m, sc, opts))
         inp = np.array([c in C.PLANE_COORDINATES[run.direction] for c in names])
         out_idx = np.flatnonzero(~inp)
         in_idx = np.flatnonzero(inp)
@@ -104,7 +107,19 @@ def main():
         c_oi = np.linalg.norm(A[np.ix_(n + out_idx, in_idx)])
         c_ii = np.linalg.norm(A[np.ix_(n + in_idx, in_idx)])
         Mq = np.asarray(dynamics.mass_matrix(m, sc.q0))
-        sm, sl, sg = parts_stiffness(m, sc, opts, jnp.asarray(vq))
+        sm, sl, sg = (np.asarray(x) for x in parts_stiffness(m, sc, opts, jnp.asarray(vq)))
+        # the drift the asymmetry at rest explains: the linear out-of-plane system from rest under
+        # its initial acceleration b, after 300 ms (matrix exponential of the augmented system),
+        # against the error the solver admits per step on a coordinate that is near 0 (atol)
+        from scipy.linalg import expm
+
+        Aoo = A[np.ix_(so, so)]
+        k = len(so)
+        aug = np.zeros((k + 1, k + 1))
+        aug[:k, :k] = Aoo
+        aug[:k, k] = f0[so]
+        drift = np.abs((expm(aug * 0.3)[:k, k])[: len(out_idx)]).max()
+        seed = opts.atol * np.exp(sigma * 0.3) if sigma > 0 else opts.atol
         vMv = float(vq @ Mq @ vq)
         contrib = {}
         for name, grp, val in zip(top.muscle_names, top.muscle_groups, sm):
@@ -119,7 +134,8 @@ def main():
         top_coord = names[int(np.argmax(np.abs(vq)))]
         print(f"| {run.condition} | {len(out_idx)} (mode mostly `{top_coord}`) | {modes} | "
               f"{1e3 / sigma if sigma > 0 else float('inf'):.0f} | {np.exp(sigma * 0.3) if sigma > 0 else 1:.1e} | "
-              f"{c_oi / c_ii:.1e} | {np.abs(f0[n + out_idx]).max():.1e} | {dtext} (sum {total:.0f} vs lambda^2 {sigma ** 2:.0f}) |")
+              f"{c_oi / c_ii:.1e} | {np.abs(f0[n + out_idx]).max():.1e} | {drift:.1e} | {seed:.1e} | {dtext} "
+              f"(sum {total:.0f} vs lambda^2 {sigma ** 2:.0f}) |", flush=True)
 
 
 if __name__ == "__main__":
