@@ -15,6 +15,8 @@ nav:
   - The model: model.md
   - Formats: formats.md
   - The study: study.md
+  - Planar runs: planar-runs.md
+  - Study next to the paper: study-comparison.md
   - Fitting: fitting.md
   - Sensitivity: sensitivity.md
   - Head kinematics and injury metrics: head-kinematics.md
