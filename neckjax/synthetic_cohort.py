@@ -1,6 +1,6 @@
 """Generate a SYNTHETIC cohort in the format of ``cohorts/README.md``.
 
-    python -m neckjax.synthetic_cohort --out cohorts/default --seed 1
+    python -m neckjax.synthetic_cohort --out neckjax/data/cohorts/default --seed 1
 
 The paper's own 10 subjects are not available here, so the embedded default cohort is made by
 this module, and every file it writes says so. It draws 5 female and 5 male subjects from cited
