@@ -38,5 +38,10 @@ def run(argv) -> None:
     raise SystemExit(main(list(argv)))
 
 
+def console_main() -> None:
+    """The ``neckjax`` console script: exactly ``python -m neckjax`` (host devices included)."""
+    run(sys.argv[1:])
+
+
 if __name__ == "__main__":
     run(sys.argv[1:])

@@ -376,10 +376,3 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"{parser.prog} {args.command}: error: {msg}", file=sys.stderr)
         return 2
-
-
-def console_main() -> None:
-    """The ``neckjax`` console script: exactly ``python -m neckjax`` (host devices included)."""
-    from .__main__ import run
-
-    run(sys.argv[1:])

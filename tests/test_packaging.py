@@ -100,7 +100,7 @@ def test_ci_treats_no_collected_test_as_failure():
 def test_pyproject_metadata():
     meta = tomllib.loads((REPO / "pyproject.toml").read_text())
     p = meta["project"]
-    assert p["scripts"] == {"neckjax": "neckjax.cli:console_main"}
+    assert p["scripts"] == {"neckjax": "neckjax.__main__:console_main"}
     deps = {re.split(r"[<>=!~ \[]", d, maxsplit=1)[0]: d for d in p["dependencies"]}
     assert deps["numpy"].startswith("numpy>=2")  # np.trapezoid
     assert "docs" in p["optional-dependencies"] and "test" in p["optional-dependencies"]
@@ -170,7 +170,7 @@ sys.argv = ["neckjax", *ARGV]
 
 
 def _entry(how: str, argv: list[str]) -> dict:
-    run = {"script": "cli.console_main()",
+    run = {"script": "import neckjax.__main__ as entry; entry.console_main()",
            "module": "import runpy; runpy.run_module('neckjax', run_name='__main__', alter_sys=True)"}[how]
     code = FAKE_MAIN.replace("ARGV", repr(argv)) + run
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
