@@ -28,12 +28,11 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
+from machine_info import machine  # noqa: E402, F401 (re-exported for bench_fit)
 
 import neckjax  # noqa: E402
-from neckjax.io import build_scenario  # noqa: E402
-from neckjax.simulate import simulate_batch, stack  # noqa: E402
-
-from machine_info import machine  # noqa: E402, F401 (re-exported for bench_fit)
+from neckjax.simulate.ode import simulate_batch, stack  # noqa: E402
+from neckjax.simulate.scenario import build_scenario  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
 
@@ -106,7 +105,7 @@ def main(argv=None):
         print(json.dumps(row))
 
     if a.opensim:
-        from neckjax import twin
+        from neckjax.opensim import twin
 
         n = a.opensim
         specs = [impact_spec(k, ligament_rate=False) for k in range(n)]

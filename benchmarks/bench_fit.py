@@ -25,11 +25,10 @@ jax.config.update("jax_enable_x64", True)
 
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from bench_batch import OUT, build, impact_spec, machine  # noqa: E402
 
 import neckjax  # noqa: E402
-from neckjax.simulate import _solve, simulate_batch  # noqa: E402
-
-from bench_batch import OUT, build, impact_spec, machine  # noqa: E402
+from neckjax.simulate.ode import simulate_batch, solve  # noqa: E402
 
 FIELDS = ("rest_length", "area", "toe_strain", "E_toe", "E_lin", "m_rate")
 
@@ -55,7 +54,7 @@ def main(argv=None):
 
     def loss(logf):
         m = perturbed(model, logf)
-        q = jax.vmap(lambda s: _solve(m, s, opt).q)(sc)
+        q = jax.vmap(lambda s: solve(m, s, opt).q)(sc)
         return jnp.mean((q - target) ** 2)
 
     res = {"date": date.today().isoformat(), "machine": machine(), "precision": "float64", "runs": a.runs,

@@ -7,7 +7,7 @@
     python benchmarks/bench_sweep.py throughput [--points 69] [--t-end 0.1]   # one sweep of thousands
 
 Impacts are the study's (embedded synthetic cohort, subject models, activation sets and loads;
-rigid tendons, 80 rate-dependent ligaments; :func:`neckjax.sweep.make_plan`). Results go to
+rigid tendons, 80 rate-dependent ligaments; :func:`neckjax.sweep.plan.make_plan`). Results go to
 ``benchmarks/results/bench_sweep_<part>.json`` with the machine, the date and ``uptime`` load.
 """
 
@@ -61,17 +61,17 @@ def curve(a):
     import numpy as np
 
     import neckjax
-    from neckjax import sweep as W
-    from neckjax.simulate import simulate_batch
+    from neckjax.simulate.ode import simulate_batch
+    from neckjax.sweep import plan as W_plan
 
     model = neckjax.load_model()
-    plan = W.make_plan(model, study_spec(a.t_end), log=print)
+    plan = W_plan.make_plan(model, study_spec(a.t_end), log=print)
     opt = plan.options
     res = {"machine": machine(), "load_before": load(), "t_end_s": a.t_end, "precision": "float64",
            "what": "simulate_batch (one vmapped solve) of the study's impacts, cycled; one device", "rows": []}
     for n in a.sizes:
         idx = [i % plan.n_impacts for i in range(n)]
-        m, s = W.chunk_inputs(plan, idx, jnp.float64)
+        m, s = W_plan.chunk_inputs(plan, idx, jnp.float64)
         t0 = time.perf_counter()
         comp = simulate_batch.lower(m, s, opt, model_batched=True).compile()
         tc = time.perf_counter() - t0
@@ -97,25 +97,27 @@ def precision(a):
     import numpy as np
 
     import neckjax
-    from neckjax import sweep as W
-    from neckjax.simulate import simulate_batch
+    from neckjax.batch import lanes as W_lanes
+    from neckjax.simulate.ode import simulate_batch
+    from neckjax.sweep import plan as W_plan
+    from neckjax.sweep import table as W_table
 
     model = neckjax.load_model()
     spec = {"cohort": "default", "subjects": ["SYN01", "SYN02"], "t_end": a.t_end}
-    plan = W.make_plan(model, spec, log=print)
+    plan = W_plan.make_plan(model, spec, log=print)
     idx = list(range(plan.n_impacts))[:a.n]
     out = {}
     lb = load()
     for dt in (jnp.float64, jnp.float32):
-        m, s = W.chunk_inputs(plan, idx, dt)
+        m, s = W_plan.chunk_inputs(plan, idx, dt)
         t0 = time.perf_counter()
         comp = simulate_batch.lower(m, s, plan.options, model_batched=True).compile()
         tc = time.perf_counter() - t0
         t0 = time.perf_counter()
         traj = jax.device_get(comp(m, s, plan.options, model_batched=True))
         tr = time.perf_counter() - t0
-        summ = jax.device_get(jax.jit(lambda mm, ss, tt: W.summarise(mm, ss, tt, plan.options, True))(m, s, traj))
-        rows = W.rows_of_chunk(plan, idx, summ, True)
+        summ = jax.device_get(jax.jit(lambda mm, ss, tt: W_lanes.summarise(mm, ss, tt, plan.options, True))(m, s, traj))
+        rows = W_table.rows_of_chunk(plan, idx, summ, True)
         out[np.dtype(dt).name] = dict(traj=traj, rows=rows, compile_s=tc, run_s=tr)
     a64, a32 = out["float64"], out["float32"]
     q64, q32 = np.asarray(a64["traj"].q, float), np.asarray(a32["traj"].q, float)
@@ -152,8 +154,8 @@ def _twin_specs(n, t_end, ligament_rate=True):
     import numpy as np
 
     import neckjax
-    from neckjax import study as S
-    from neckjax.cohort_io import default_cohort_dir, read_cohort
+    from neckjax.params.cohort_io import default_cohort_dir, read_cohort
+    from neckjax.study import runs as S
 
     model = neckjax.load_model()
     runs, models, _ = S.build_runs(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
@@ -173,7 +175,7 @@ def _twin_specs(n, t_end, ligament_rate=True):
 
 def _export_subjects(models, out_dir, ligament_rate):
     """Each distinct subject model as an exported .osim file (no meshes); the file of each impact."""
-    from neckjax.export_osim import export_osim
+    from neckjax.opensim.export import export_osim
 
     files, seen = [], {}
     for m in models:
@@ -185,7 +187,7 @@ def _export_subjects(models, out_dir, ligament_rate):
 
 
 def _twin_one(job):
-    from neckjax import twin
+    from neckjax.opensim import twin
 
     spec, osim_file = job
     t0 = time.perf_counter()
@@ -320,10 +322,9 @@ def resume(a):
     """A sweep run whole, and the same sweep killed (SIGKILL) half-way and resumed: equal tables?"""
     import shutil
     import signal
+    import tempfile
 
     import pandas as pd
-
-    import tempfile
 
     out = Path(a.dir or tempfile.mkdtemp(prefix="neckjax-resume-"))
     if out.exists():

@@ -1,8 +1,8 @@
 """neckjax: a differentiable JAX simulator of the human head and neck for head-impact research.
 
 The public names below are imported on first use, so ``import neckjax`` is quick and starts
-neither JAX nor anything else. ``neckjax.simulate`` is the module of the simulator (its function
-of one run is ``neckjax.simulate.simulate``; a batch is ``neckjax.simulate_batch``).
+neither JAX nor anything else. ``neckjax.simulate.ode`` is the module of the simulator (its function
+of one run is ``neckjax.simulate.ode.simulate``; a batch is ``neckjax.simulate_batch``).
 """
 
 from __future__ import annotations
@@ -14,24 +14,23 @@ __version__ = "0.1.0"
 # public name -> the submodule that defines it
 _EXPORTS = {
     # the model
-    "LOCKED_20DOF": "model", "Model": "model", "build_model": "model", "load_model": "model",
-    "scale_model": "model",
+    "LOCKED_20DOF": "model.build", "Model": "model.build", "build_model": "model.build", "load_model": "model.build",
+    "scale_model": "model.build",
     # tables and scenarios
-    "load_params": "io", "read_table": "io", "read_scenarios": "io", "build_scenario": "io",
+    "load_params": "params.tables", "read_table": "params.tables", "read_scenarios": "simulate.scenario", "build_scenario": "simulate.scenario",
     # the simulator
-    "Options": "simulate", "Scenario": "simulate", "Trajectory": "simulate", "simulate_batch": "simulate",
-    "stack": "simulate",
+    "Options": "simulate.ode", "Scenario": "simulate.ode", "Trajectory": "simulate.ode", "simulate_batch": "simulate.ode",
+    "stack": "simulate.ode",
     # cohorts and the study
-    "Cohort": "cohort_io", "read_cohort": "cohort_io", "default_cohort_dir": "cohort_io",
-    "run_study": "study", "write_study": "study",
+    "Cohort": "params.cohort_io", "read_cohort": "params.cohort_io", "default_cohort_dir": "params.cohort_io",
+    "run_study": "study.runs", "write_study": "study.runs",
     # sweeps
-    "read_spec": "sweep", "run_sweep": "sweep",
+    "read_spec": "sweep.spec", "run_sweep": "sweep.run",
     # packaged data
-    "example_names": "resources", "example_path": "resources",
+    "example_names": "params.resources", "example_path": "params.resources",
 }
 # submodules reachable as attributes (imported on first use)
-_SUBMODULES = ("analysis", "cohort", "cohort_io", "dynamics", "fit", "io", "kinematics", "model", "resources",
-               "sensitivity", "simulate", "study", "sweep", "targets")
+_SUBMODULES = ("analysis", "dynamics", "fit", "kinematics", "model", "simulate", "study", "sweep")
 
 __all__ = sorted([*_EXPORTS, *_SUBMODULES])
 

@@ -3,7 +3,6 @@
 import os
 import sys
 
-
 SHARDED_COMMANDS = ("sweep", "study")  # they shard their runs over the local devices
 
 
@@ -33,7 +32,7 @@ def run(argv) -> None:
     if flags is not None:
         os.environ["XLA_FLAGS"] = flags
 
-    from .cli import main
+    from .cli.commands import main
 
     raise SystemExit(main(list(argv)))
 

@@ -24,12 +24,12 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from neckjax import cohort as C
-from neckjax import dynamics
-from neckjax import simulate as S
-from neckjax import study as St
-from neckjax.cohort_io import Cohort, default_cohort_dir, read_cohort
-from neckjax.model import load_model
+from neckjax.dynamics import rigid_body as dynamics
+from neckjax.model.build import load_model
+from neckjax.params.cohort_io import Cohort, default_cohort_dir, read_cohort
+from neckjax.simulate import ode as S
+from neckjax.study import cohort as C
+from neckjax.study import runs as St
 
 
 @eqx.filter_jit

@@ -31,9 +31,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 import pandas as pd
 
-from neckjax import study as St
-from neckjax.cohort_io import default_cohort_dir, read_cohort
-from neckjax.model import load_model, scale_model
+from neckjax.model.build import load_model, scale_model
+from neckjax.params.cohort_io import default_cohort_dir, read_cohort
+from neckjax.study import runs as St
 
 G = 9.80665
 # Reynier et al. 2020 (LITERATURE.md section 5): mean, sd of peak resultant linear acceleration (g)
@@ -66,8 +66,8 @@ CONTRIBUTORS = ("active_muscle", "passive_muscle", "ligament", "gravity")
 def peak_kinematics(kin: pd.DataFrame) -> pd.DataFrame:
     """Peak |planar linear acceleration| (g), |angular velocity| (rad/s) and |angular acceleration|
     (rad/s^2) of every run in the kinematics window (the study's kinematics.csv), and its phases
-    (:func:`neckjax.analysis.phases`; the window starts at the load's onset and ends with the run)."""
-    from neckjax.analysis import phases
+    (:func:`neckjax.analysis.metrics.phases`; the window starts at the load's onset and ends with the run)."""
+    from neckjax.analysis.metrics import phases
 
     rows = []
     for (subject, cond), d in kin.groupby(["subject", "condition"], sort=False):

@@ -5,7 +5,7 @@ from pathlib import Path
 # the cache is exercised by the sweep tests in subprocesses and measured in benchmarks/). A cache
 # for the test session would shorten a first run only by programs compiled twice in it, and JAX
 # does not store the solver programs (their equinox runtime checks are host callbacks); the
-# costliest repeated one, the static-balance terms, is kept in the process by neckjax.cohort. It
+# costliest repeated one, the static-balance terms, is kept in the process by neckjax.study.cohort. It
 # would also switch on neckjax's own program store and kept sweep plans under the tests.
 os.environ.setdefault("NECKJAX_COMPILATION_CACHE", "off")
 
@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from neckjax import resources  # noqa: E402
+from neckjax.params import resources  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 DATA = Path(__file__).resolve().parent / "data"

@@ -12,10 +12,10 @@ import pandas as pd
 import pytest
 from conftest import OSIM
 
-from neckjax import io
-from neckjax.cli import main
+from neckjax.cli.commands import main
+from neckjax.params import tables as io
 
-MANIFEST = ".neckjax-manifest.json"  # neckjax.outputs.MANIFEST (imported where used: the tests also run on older code)
+MANIFEST = ".neckjax-manifest.json"  # neckjax.core.outputs.MANIFEST (imported where used: the tests also run on older code)
 
 USER_FILE = "thesis.txt"
 
@@ -64,19 +64,19 @@ def _rate_target(tmp_path, header="label,rate_mm_s,reference_rate_mm_s,ratio,ele
 
 def _command(name, tmp_path, out, monkeypatch):
     """argv of ``name`` writing to ``out``, with its computation replaced by the sentinel."""
-    import neckjax.fit
-    import neckjax.sensitivity
-    import neckjax.study
-    import neckjax.sweep
+    import neckjax.fit.command
+    import neckjax.fit.sensitivity
+    import neckjax.study.runs
+    import neckjax.sweep.run
 
-    monkeypatch.setattr(neckjax.study, "run_study", _sentinel)
-    monkeypatch.setattr(neckjax.sweep, "kept_plan", _sentinel)
-    monkeypatch.setattr(neckjax.sensitivity, "setup", _sentinel)
-    monkeypatch.setattr(neckjax.fit, "build_problem", _sentinel)
-    monkeypatch.setattr("neckjax.cli.run_scenarios", _sentinel)
-    monkeypatch.setattr("neckjax.osim.import_osim", _sentinel)
-    monkeypatch.setattr("neckjax.io.read_poses", _sentinel)
-    monkeypatch.setattr("neckjax.export_osim.parse_scale", _sentinel)
+    monkeypatch.setattr(neckjax.study.runs, "run_study", _sentinel)
+    monkeypatch.setattr(neckjax.sweep.run, "kept_plan", _sentinel)
+    monkeypatch.setattr(neckjax.fit.sensitivity, "setup", _sentinel)
+    monkeypatch.setattr(neckjax.fit.command, "build_problem", _sentinel)
+    monkeypatch.setattr("neckjax.cli.commands.run_scenarios", _sentinel)
+    monkeypatch.setattr("neckjax.params.osim.import_osim", _sentinel)
+    monkeypatch.setattr("neckjax.params.tables.read_poses", _sentinel)
+    monkeypatch.setattr("neckjax.opensim.export.parse_scale", _sentinel)
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps({"scenarios": [SCENARIO]}))
     poses = tmp_path / "poses.csv"
@@ -156,7 +156,7 @@ def test_simulate_force_writes_beside_user_file_and_replaces_only_its_own(tmp_pa
     second call (its own previous output) needs no --force and replaces only what the first wrote."""
     out = _user_dir(tmp_path / "mine")
     table = pd.DataFrame({"time": [0.0, 0.001], "pitch2": [0.0, 0.1]})
-    monkeypatch.setattr("neckjax.cli.run_scenarios", lambda model, specs, *a, **k: [
+    monkeypatch.setattr("neckjax.cli.commands.run_scenarios", lambda model, specs, *a, **k: [
         (s.get("name", f"run{i:03d}"), table, 3, "") for i, s in enumerate(specs)])
     batch = _scenario(tmp_path, [dict(SCENARIO, name="a"), dict(SCENARIO, name="b")])
     assert main(["simulate", str(batch), "--out", str(out), "--quiet", "--force"]) == 0
@@ -172,7 +172,8 @@ def test_simulate_force_writes_beside_user_file_and_replaces_only_its_own(tmp_pa
 def test_output_dir_force_deletes_only_listed_files(tmp_path):
     """The shared helper: --force over another command's output deletes the files its manifest
     lists, never a file it does not list (even one named like an output)."""
-    from neckjax.outputs import MANIFEST as name, claim_dir
+    from neckjax.core.outputs import MANIFEST as name
+    from neckjax.core.outputs import claim_dir
 
     assert name == MANIFEST
     out = _user_dir(tmp_path / "d")
@@ -206,7 +207,7 @@ def test_output_dir_force_deletes_only_listed_files(tmp_path):
 @pytest.mark.parametrize("name, message", [("../../x", "name must be"), ("runs.csv", "reserved"), (7, "got 7"),
                                            (".", "name must be"), ("a/b", "name must be"), ("", "name must be")])
 def test_scenario_names_checked_before_simulating(name, message, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("neckjax.simulate.simulate_batch", _sentinel)
+    monkeypatch.setattr("neckjax.simulate.ode.simulate_batch", _sentinel)
     batch = _scenario(tmp_path, [dict(SCENARIO, name=name), dict(SCENARIO, name="ok")])
     assert main(["simulate", str(batch), "--out", str(tmp_path / "o" / "out"), "--quiet"]) == 2
     assert message in _one_line_error(capsys)
@@ -214,11 +215,11 @@ def test_scenario_names_checked_before_simulating(name, message, tmp_path, monke
 
 
 def test_duplicate_names_and_sweep_names(tmp_path, monkeypatch, capsys, model):
-    monkeypatch.setattr("neckjax.simulate.simulate_batch", _sentinel)
+    monkeypatch.setattr("neckjax.simulate.ode.simulate_batch", _sentinel)
     batch = _scenario(tmp_path, [dict(SCENARIO, name="a"), dict(SCENARIO, name="a")])
     assert main(["simulate", str(batch), "--out", str(tmp_path / "out"), "--quiet"]) == 2
     assert "used twice" in _one_line_error(capsys)
-    from neckjax.sweep import make_plan
+    from neckjax.sweep.plan import make_plan
 
     with pytest.raises(ValueError, match="name must be"):
         make_plan(model, {"scenarios": [dict(SCENARIO, name="../x")]}, log=lambda *a: None)
@@ -227,7 +228,7 @@ def test_duplicate_names_and_sweep_names(tmp_path, monkeypatch, capsys, model):
 # --- 3. resume integrity ------------------------------------------------------------------------
 
 def _small_cohort(tmp_path):
-    from neckjax.cohort_io import default_cohort_dir
+    from neckjax.params.cohort_io import default_cohort_dir
 
     d = tmp_path / "cohort"
     shutil.copytree(default_cohort_dir(), d, ignore=shutil.ignore_patterns("*.png"))
@@ -238,15 +239,16 @@ def test_resumed_sweep_refused_after_cohort_or_params_change(tmp_path, monkeypat
     """A sweep killed after its first chunk (its directory as it then is), resumed after a cohort
     force file changed, or with other parameter tables: refused with a one-line reason before
     anything is built; unchanged, it goes on (to the sentinel standing in for the compilation)."""
-    import neckjax.sweep as W
-    from neckjax.model import scale_model
+    import neckjax.sweep.run as W
+    import neckjax.sweep.spec as W_spec
+    from neckjax.model.build import scale_model
 
     cohort = _small_cohort(tmp_path)
     spec = {"cohort": str(cohort), "subjects": ["SYN01"], "conditions": ["extension_relaxed"], "t_end": 0.01}
     out = tmp_path / "sweep"
     out.mkdir()
     inputs = W.sweep_inputs(model, spec) if hasattr(W, "sweep_inputs") else {}
-    (out / "sweep.json").write_text(json.dumps({"spec_hash": W.spec_hash(spec), "spec": spec, "inputs": inputs,
+    (out / "sweep.json").write_text(json.dumps({"spec_hash": W_spec.spec_hash(spec), "spec": spec, "inputs": inputs,
                                                 "chunk": 1, "lanes": 1, "n_impacts": 1, "n_chunks": 1}))
     (out / MANIFEST).write_text(json.dumps({"command": "sweep", "files": ["sweep.json"]}))
     monkeypatch.setattr(W, "kept_plan", _sentinel)  # the checks come before the runs are built
@@ -266,14 +268,15 @@ def test_resumed_sweep_refused_after_cohort_or_params_change(tmp_path, monkeypat
 
 def test_fit_resume_checks_params(tmp_path, monkeypatch, capsys):
     """A fit interrupted after a checkpoint, resumed after its --params changed: refused (one line)."""
-    import neckjax.fit as F
-    from neckjax.io import PARAMS_DIR
+    import neckjax.fit.command as F
+    import neckjax.fit.optimizer as F_optimizer
+    from neckjax.params.tables import PARAMS_DIR
 
     params = tmp_path / "params"
     shutil.copytree(PARAMS_DIR, params, ignore=shutil.ignore_patterns("*.png"))
 
     def interrupted(problem, settings, ckdir, **k):  # one checkpoint, then Ctrl-C
-        F._save_checkpoint(ckdir, _fake_checkpoint(), [])
+        F_optimizer._save_checkpoint(ckdir, _fake_checkpoint(), [])
         raise KeyboardInterrupt
 
     monkeypatch.setattr(F, "optimize", interrupted)
@@ -295,14 +298,14 @@ def _fake_checkpoint():
 
 def test_fit_checkpoint_is_one_atomic_file(tmp_path, monkeypatch):
     """Each step's checkpoint is one file, replaced once: a kill leaves the old step or the new one."""
-    import neckjax.fit as F
+    import neckjax.fit.optimizer as F_optimizer
 
     replaced, orig = [], os.replace
     monkeypatch.setattr(os, "replace", lambda a, b: (replaced.append(os.path.basename(b)), orig(a, b)))
     ck, hist = _fake_checkpoint(), [{"start": 0, "step": 0, "loss": 1.0}, {"start": 0, "step": 1, "loss": 0.5}]
-    F._save_checkpoint(tmp_path, ck, hist)
-    assert replaced == [F.CHECKPOINT_FILE] and os.listdir(tmp_path) == [F.CHECKPOINT_FILE]
-    got, got_hist = F._load_checkpoint(tmp_path, (np.zeros(2), np.array(0)))
+    F_optimizer._save_checkpoint(tmp_path, ck, hist)
+    assert replaced == [F_optimizer.CHECKPOINT_FILE] and os.listdir(tmp_path) == [F_optimizer.CHECKPOINT_FILE]
+    got, got_hist = F_optimizer._load_checkpoint(tmp_path, (np.zeros(2), np.array(0)))
     assert got_hist == hist and got["step"] == 3 and got["best_loss"] == 0.25
     np.testing.assert_array_equal(got["state"][0], [1.0, 2.0])
     np.testing.assert_array_equal(got["z"], [0.5])
@@ -311,7 +314,7 @@ def test_fit_checkpoint_is_one_atomic_file(tmp_path, monkeypatch):
 # --- 4. bounded work ----------------------------------------------------------------------------
 
 def test_unbounded_run_refused_with_estimate_and_limit(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("neckjax.simulate.simulate_batch", _sentinel)
+    monkeypatch.setattr("neckjax.simulate.ode.simulate_batch", _sentinel)
     spec = dict(SCENARIO, t_end=1e6)
     assert main(["simulate", str(_scenario(tmp_path, spec)), "--out", str(tmp_path / "out"), "--quiet"]) == 2
     err = _one_line_error(capsys)
@@ -332,7 +335,7 @@ def test_memory_estimate_counts_samples_states_lanes(model):
 
 
 def test_sweep_cohort_t_end_bounded(tmp_path, model):
-    from neckjax.sweep import make_plan
+    from neckjax.sweep.plan import make_plan
 
     spec = {"cohort": str(_small_cohort(tmp_path)), "subjects": ["SYN01"], "t_end": 1e6}
     with pytest.raises(ValueError, match="needs about .* of memory"):
@@ -342,7 +345,7 @@ def test_sweep_cohort_t_end_bounded(tmp_path, model):
 # --- 5. strict tables -----------------------------------------------------------------------------
 
 def test_misspelt_rate_column_refused(tmp_path, model):
-    from neckjax.targets import read_rate_target
+    from neckjax.fit.targets import read_rate_target
 
     with pytest.raises(ValueError, match="unknown column 'elemnts' \\(did you mean 'elements'\\?\\)"):
         read_rate_target(_rate_target(tmp_path, header="label,rate_mm_s,reference_rate_mm_s,ratio,elemnts"), model)
@@ -350,7 +353,7 @@ def test_misspelt_rate_column_refused(tmp_path, model):
 
 
 def test_misspelt_cohort_column_refused(tmp_path):
-    from neckjax.cohort_io import read_cohort
+    from neckjax.params.cohort_io import read_cohort
 
     d = _small_cohort(tmp_path)
     text = (d / "subjects.csv").read_text()
@@ -380,7 +383,7 @@ def test_ragged_rows_refused_and_comments_read_alike(tmp_path, model):
 
 @pytest.mark.parametrize("rate", ["-1", "0", "nan"])
 def test_non_positive_learning_rate_refused(rate, tmp_path, monkeypatch, capsys):
-    import neckjax.fit as F
+    import neckjax.fit.command as F
 
     monkeypatch.setattr(F, "build_problem", _sentinel)
     argv = ["fit", "--target", str(_rate_target(tmp_path)), "--fit", "m_rate", "--out", str(tmp_path / "o"),
@@ -393,7 +396,7 @@ def test_run_leaving_coordinate_ranges_is_flagged(tmp_path, monkeypatch, capsys,
     """A run whose coordinates leave the .osim's ranges: a warning line and runs.csv's warning column."""
     import jax.numpy as jnp
 
-    import neckjax.simulate as S
+    import neckjax.simulate.ode as S
 
     t = model.topology
     k = t.coordinate_names.index("aux7jnt_r3")  # T1-C7 flexion-extension: the .osim couples it to pitch2
@@ -417,7 +420,7 @@ def test_run_leaving_coordinate_ranges_is_flagged(tmp_path, monkeypatch, capsys,
 
 
 def test_messages_show_plain_numbers(tmp_path):
-    from neckjax.cohort_io import read_cohort
+    from neckjax.params.cohort_io import read_cohort
 
     d = _small_cohort(tmp_path)
     f = d / "forces" / "SYN01_extension_relaxed.csv"
@@ -431,7 +434,7 @@ def test_messages_show_plain_numbers(tmp_path):
 
 
 def test_string_where_list_expected(tmp_path, model):
-    from neckjax.sweep import make_plan
+    from neckjax.sweep.plan import make_plan
 
     spec = {"cohort": str(_small_cohort(tmp_path)), "subjects": "SYN01"}
     with pytest.raises(ValueError, match="subjects must be a list of strings, got 'SYN01'"):

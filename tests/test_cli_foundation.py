@@ -9,10 +9,10 @@ import pandas as pd
 import pytest
 from conftest import OSIM
 
-from neckjax import kinematics as K
-from neckjax import resources
-from neckjax.cli import main
-from neckjax.osim import sha256
+from neckjax.cli.commands import main
+from neckjax.kinematics import chain as K
+from neckjax.params import resources
+from neckjax.params.osim import sha256
 
 PARAMS = resources.PARAMS_DIR
 GENERATED = ["bodies", "bodies_osim", "joints", "coordinates", "muscles", "muscle_path_points", "bushings", "couplers"]

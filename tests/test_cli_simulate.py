@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from neckjax.cli import main
-from neckjax.resources import example_path
+from neckjax.cli.commands import main
+from neckjax.params.resources import example_path
 
 EXAMPLE = json.loads(example_path("posterior_impact").read_text())
 

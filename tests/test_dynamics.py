@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import DATA
 
-from neckjax import dynamics as D
 from neckjax import forces as F
+from neckjax.dynamics import rigid_body as D
 
 REL = 1e-9
 
@@ -88,7 +88,7 @@ def test_kinetic_energy_from_mass_matrix(model, ref):
 
 
 def _jacobian_qdd(model, q, u, tau, free=None):
-    from neckjax import kinematics as K
+    from neckjax.kinematics import chain as K
 
     R, o, W, C = K.frames_and_axes(model, q)
     return D.jacobian_dynamics(model, R, o, K.body_jacobians(model.topology, o, W, C), W, C, u, tau, free=free)

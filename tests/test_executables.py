@@ -1,4 +1,4 @@
-"""Compiled programs kept on disk (neckjax.executables): stored, loaded, keyed, recompiled when bad."""
+"""Compiled programs kept on disk (neckjax.core.executables): stored, loaded, keyed, recompiled when bad."""
 
 import json
 import os
@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from neckjax.executables import Prefetch, compile_cached
+from neckjax.core.executables import Prefetch, compile_cached
 
 
 class Params(eqx.Module):

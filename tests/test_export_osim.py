@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 from conftest import DATA, REPO
 
-from neckjax import kinematics as K
-from neckjax.cli import main
-from neckjax.io import build_scenario
-from neckjax.model import scale_model
-from neckjax.simulate import simulate
+from neckjax.cli.commands import main
+from neckjax.kinematics import chain as K
+from neckjax.model.build import scale_model
+from neckjax.simulate.ode import simulate
+from neckjax.simulate.scenario import build_scenario
 
 CASES = ("passive_posterior_ligaments", "rigid_posterior_ligaments")  # the first is exported afresh below
 # OpenSim runs only in subprocesses: the test session never imports it (its libraries and JAX's
@@ -104,7 +104,7 @@ def _read_exported(tmp_path, osim_file, poses, scenario=None):
 
 
 def _check_muscles(model, params):
-    from neckjax.forces.muscle import PASSIVE_STRAIN, TENDON_STRAIN
+    from neckjax.forces.muscle_curves import PASSIVE_STRAIN, TENDON_STRAIN
 
     M = model.muscles
     expected = np.stack([np.asarray(x) for x in (M.max_isometric_force, M.optimal_fiber_length,
@@ -119,7 +119,7 @@ def _check_muscles(model, params):
 def test_exported_file_loads_and_agrees(tmp_path, passive_case):
     """Export afresh (the command), read it in OpenSim: no warnings, same lengths, same muscle
     parameters, same run."""
-    from neckjax.export_osim import RATE_NOTE
+    from neckjax.opensim.export import RATE_NOTE
 
     (spec, _, _, scaled, _), neckjax_trajectory = passive_case
     out = tmp_path / "sub" / "neck.osim"
@@ -165,8 +165,8 @@ def test_rate_ligament_expression_is_the_law(model):
     speeds through the 10 mm/s threshold, with m_rate tripled so that the rate term is large."""
     import math
 
-    from neckjax.export_osim import rate_ligament_expression
     from neckjax.forces.ligament import QUASI_STATIC_RATE, ligament_force
+    from neckjax.opensim.elements import rate_ligament_expression
 
     L = model.ligaments
     arr = {k: np.asarray(getattr(L, k), float) for k in ("rest_length", "area", "toe_strain", "E_toe", "E_lin",
@@ -195,7 +195,7 @@ def test_rate_ligament_expression_is_the_law(model):
 @needs_opensim
 def test_export_with_rate_ligaments(tmp_path):
     """``--ligament-rate``: 80 ExpressionBasedPointToPointForce ligaments, no Ligament, the note says so."""
-    from neckjax.export_osim import RATE_LAW_NOTE
+    from neckjax.opensim.export import RATE_LAW_NOTE
 
     out = tmp_path / "rate.osim"
     r = _run("-m", "neckjax", "export-osim", "--out", str(out), "--no-meshes", "--ligament-rate")
@@ -208,8 +208,8 @@ def test_export_with_rate_ligaments(tmp_path):
 @needs_opensim
 def test_exported_subject_model_equals_neckjax(tmp_path, model):
     """A cohort subject (geometry and masses scaled): masses and lengths as neckjax's subject model."""
-    from neckjax.cohort import subject_model
-    from neckjax.cohort_io import default_cohort_dir, read_cohort
+    from neckjax.params.cohort_io import default_cohort_dir, read_cohort
+    from neckjax.study.cohort import subject_model
 
     cohort = read_cohort(default_cohort_dir())
     row = cohort.subjects.iloc[0]

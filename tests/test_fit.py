@@ -13,11 +13,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from neckjax import targets as T
-from neckjax.cli import main
-from neckjax.fit import CHECKPOINT_FILE, FitInterrupted, FitSettings, build_problem, objective, optimize
-from neckjax.model import scale_model
-from neckjax.resources import PARAMS_DIR, example_path
+from neckjax.cli.commands import main
+from neckjax.fit import targets as T
+from neckjax.fit.optimizer import CHECKPOINT_FILE, FitInterrupted, optimize
+from neckjax.fit.problem import FitSettings, build_problem, objective
+from neckjax.model.build import scale_model
+from neckjax.params.resources import PARAMS_DIR, example_path
 
 ROOT = Path(__file__).resolve().parent.parent
 # the Mattucci 2012 raw curves (GPL-3.0): the repository's data folder, not in the package
@@ -47,7 +48,7 @@ def test_rate_target_formula(model, tmp_path):
 
 def test_rate_fit_recovers_known_factor(tmp_path):
     """Synthetic ratios made with m_rate x 0.3 -> the fit returns 0.3."""
-    from neckjax.model import load_model
+    from neckjax.model.build import load_model
 
     truth = scale_model(load_model(), {"m_rate": 0.3})
     m = float(truth.ligaments.m_rate[truth.topology.ligament_names.index("ALL_C7C6")])
@@ -120,7 +121,7 @@ def test_characteristic_curve_parameters_match_the_literature_table():
 def test_fsu_moment_is_tension_times_length_derivative(model, tmp_path):
     """Eq. 10 moment of a unit = sum F dl/dtheta, checked against central differences of the
     lengths; only the unit's ligaments (no LN) count."""
-    from neckjax.kinematics import ligament_lengths
+    from neckjax.kinematics.chain import ligament_lengths
 
     p = tmp_path / "fsu.csv"
     p.write_text("unit,coordinate,rotation_deg,moment_Nm\nC5C4,aux5jnt_r3,8,1.0\nC2C0,aux1jnt_r3,-15,-1.0\n"

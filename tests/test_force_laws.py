@@ -103,7 +103,7 @@ def test_ligament_gradients_match_finite_differences():
 
 
 def test_bushing_euler_angles_roundtrip():
-    from neckjax.spatial import euler_xyz
+    from neckjax.core.spatial import euler_xyz
 
     for a in ([0.1, -0.2, 0.3], [0.0, 0.0, 0.0], [-0.5, 0.4, 1.0]):
         np.testing.assert_allclose(bushing.body_fixed_xyz(euler_xyz(jnp.asarray(a))), a, atol=1e-15)

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from conftest import DATA
 
-from neckjax.cli import main
-from neckjax.io import build_scenario
-from neckjax.simulate import simulate
-from neckjax.torso import TORSO_COORDINATES, free_coordinates
+from neckjax.cli.commands import main
+from neckjax.dynamics.torso import TORSO_COORDINATES, free_coordinates
+from neckjax.simulate.ode import simulate
+from neckjax.simulate.scenario import build_scenario
 
 TRAJ_TOL = 1e-4  # rad (and m for the torso translation), every output sample (observed ~5e-9)
 RTOL, ATOL = 1e-10, 1e-12
@@ -78,8 +78,8 @@ def test_torso_orientation_conversions():
     free-torso state of given coordinates and rates back to them."""
     import jax.numpy as jnp
 
-    from neckjax import torso as T
-    from neckjax.spatial import np_axis_angle
+    from neckjax.core.spatial import np_axis_angle
+    from neckjax.dynamics import torso as T
 
     rng = np.random.default_rng(0)
     mats = [np.asarray(T.rotation(jnp.asarray([rng.uniform(-3, 3), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)])))
@@ -102,7 +102,7 @@ def test_free_torso_stages_gradients_equal_finite_differences():
     import jax.numpy as jnp
     from jax.test_util import check_grads
 
-    from neckjax import torso as T
+    from neckjax.dynamics import torso as T
 
     rng = np.random.default_rng(6)
     state = T.free_initial_state(jnp.asarray(rng.normal(size=6) * 0.3), jnp.asarray(rng.normal(size=6)))

@@ -1,4 +1,4 @@
-"""Head kinematics and upper-neck loads (neckjax.head) against independent references: finite
+"""Head kinematics and upper-neck loads (neckjax.analysis.head) against independent references: finite
 differences of the skull's pose along the motion the model's own q-double-dot gives, a hand
 derivation of the static condyle load from the parameter tables, the joint's free axis (a
 revolute joint passes no moment about it), and the injury metrics' definitions."""
@@ -7,10 +7,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-
-from neckjax.head import BRIC_CRITICAL, NIJ_CRITICAL, bric, head_samples, hic, nij, skull_pose
-from neckjax.io import PARAMS_DIR, build_scenario
-from neckjax.simulate import State, accelerations
+from neckjax.analysis.head import BRIC_CRITICAL, NIJ_CRITICAL, bric, head_samples, hic, nij, skull_pose
+from neckjax.params.tables import PARAMS_DIR
+from neckjax.simulate.ode import State, accelerations
+from neckjax.simulate.scenario import build_scenario
 
 G = 9.80665
 TORSO = {"t": [0.0, 0.01, 0.02, 0.04], "point": [-0.0475, 0.3613, 0.0],

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import DATA
 
-from neckjax import kinematics as K
+from neckjax.kinematics import chain as K
 
 TOL = 1e-9  # m, m/s, and (dimensionless) rotation-matrix entries
 

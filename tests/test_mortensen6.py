@@ -1,4 +1,4 @@
-"""The Mortensen 6-DOF coupled variant (``neckjax.coupled``) against OpenSim 4.6 on the .osim.
+"""The Mortensen 6-DOF coupled variant (``neckjax.simulate.coupled``) against OpenSim 4.6 on the .osim.
 
 References: tests/data/mortensen6/<case>.json (scenario; ``initial`` names independent
 coordinates) and .npz (OpenSim 4.6 on the unmodified .osim: couplers kept, no coordinate locked
@@ -14,10 +14,10 @@ import pandas as pd
 import pytest
 from conftest import DATA
 
-from neckjax.cli import main
-from neckjax.coupled import (INDEPENDENT, build_coupled_scenario, coupling_matrix, load_coupled_model,
-                             simulate_coupled)
-from neckjax.io import PARAMS_DIR, read_table
+from neckjax.cli.commands import main
+from neckjax.model.coupled import INDEPENDENT, coupling_matrix, load_coupled_model
+from neckjax.params.tables import PARAMS_DIR, read_table
+from neckjax.simulate.coupled import build_coupled_scenario, simulate_coupled
 
 TRAJ_TOL = 1e-4  # rad, all 24 coordinates, every output sample (observed ~3e-7)
 

@@ -17,6 +17,7 @@ import pytest
 from jax.test_util import check_grads
 
 from neckjax.forces import muscle as M
+from neckjax.forces import muscle_curves as M_muscle_curves
 
 REF = Path(__file__).resolve().parent / "data" / "opensim_muscle_reference.npz"
 
@@ -54,53 +55,53 @@ FIELDS = [("total", "tendon_force"), ("active", "active_along"), ("passive", "pa
 
 # --- Anchors -------------------------------------------------------------------------------
 def test_curve_anchors():
-    assert float(M.active_force_length(1.0)) == pytest.approx(1.0, abs=1e-15)
-    assert float(M.active_force_length(1.0, width_scale=1.7)) == pytest.approx(1.0, abs=1e-15)
-    assert float(M.force_velocity(0.0)) == pytest.approx(1.0, abs=1e-15)
-    assert float(M.force_velocity(-1.0)) == pytest.approx(0.0, abs=1e-15)
+    assert float(M_muscle_curves.active_force_length(1.0)) == pytest.approx(1.0, abs=1e-15)
+    assert float(M_muscle_curves.active_force_length(1.0, width_scale=1.7)) == pytest.approx(1.0, abs=1e-15)
+    assert float(M_muscle_curves.force_velocity(0.0)) == pytest.approx(1.0, abs=1e-15)
+    assert float(M_muscle_curves.force_velocity(-1.0)) == pytest.approx(0.0, abs=1e-15)
     v = jnp.linspace(-1.0, 1.0, 41)
     # The curve flattens towards v = 1, which amplifies round-off in the round trip.
-    np.testing.assert_allclose(M.force_velocity_inverse(M.force_velocity(v)), v, rtol=0, atol=5e-14)
+    np.testing.assert_allclose(M_muscle_curves.force_velocity_inverse(M_muscle_curves.force_velocity(v)), v, rtol=0, atol=5e-14)
     for e0 in (0.7, 0.6):
-        assert float(M.passive_force_length(1.0 + e0, e0)) == pytest.approx(1.0, abs=1e-15)
-        assert float(M.passive_force_length(M.MIN_NORM_FIBER_LENGTH, e0)) == pytest.approx(
+        assert float(M_muscle_curves.passive_force_length(1.0 + e0, e0)) == pytest.approx(1.0, abs=1e-15)
+        assert float(M_muscle_curves.passive_force_length(M_muscle_curves.MIN_NORM_FIBER_LENGTH, e0)) == pytest.approx(
             0.0, abs=1e-16)
     for eT in (0.049, 0.033):
-        assert float(M.tendon_force_length(1.0 + eT, eT)) == pytest.approx(1.0, abs=1e-14)
-        assert float(M.tendon_force_length(1.0, eT)) == pytest.approx(0.0, abs=1e-16)
+        assert float(M_muscle_curves.tendon_force_length(1.0 + eT, eT)) == pytest.approx(1.0, abs=1e-14)
+        assert float(M_muscle_curves.tendon_force_length(1.0, eT)) == pytest.approx(0.0, abs=1e-16)
         f = jnp.linspace(-0.1, 5.0, 52)
         np.testing.assert_allclose(
-            M.tendon_force_length(M.tendon_force_length_inverse(f, eT), eT), f, atol=1e-14)
+            M_muscle_curves.tendon_force_length(M_muscle_curves.tendon_force_length_inverse(f, eT), eT), f, atol=1e-14)
         lT = jnp.linspace(0.95, 1.06, 12)
-        np.testing.assert_allclose(jax.vmap(jax.grad(M.tendon_force_length))(lT, eT * jnp.ones(12)),
-                                   M.tendon_force_length_derivative(lT, eT), rtol=1e-14)
-    assert float(M.tendon_stiffness_factor(0.049)) == pytest.approx(np.log(6.0) / 0.049, rel=1e-15)
+        np.testing.assert_allclose(jax.vmap(jax.grad(M_muscle_curves.tendon_force_length))(lT, eT * jnp.ones(12)),
+                                   M_muscle_curves.tendon_force_length_derivative(lT, eT), rtol=1e-14)
+    assert float(M_muscle_curves.tendon_stiffness_factor(0.049)) == pytest.approx(np.log(6.0) / 0.049, rel=1e-15)
 
 
 def test_tendon_curve_below_slack_is_negative_not_zero():
     # OpenSim's curve is not clipped: it is 0 only at the slack length and tends to -c3 = -0.2.
     lT = jnp.linspace(0.5, 0.999, 20)
-    f = M.tendon_force_length(lT)
+    f = M_muscle_curves.tendon_force_length(lT)
     assert np.all(f < 0) and np.all(f > -0.2)
     assert np.all(np.diff(f) > 0)
 
 
 def test_passive_curve_is_zero_at_min_length_and_monotonic():
     l = jnp.linspace(0.1, 2.0, 50)
-    assert np.all(np.diff(M.passive_force_length(l)) > 0)
-    assert float(M.passive_force_length(0.1)) < 0
+    assert np.all(np.diff(M_muscle_curves.passive_force_length(l)) > 0)
+    assert float(M_muscle_curves.passive_force_length(0.1)) < 0
 
 
 def test_pennation_helpers():
     lopt, a0 = 0.108, 0.2618
-    w = M.fiber_width(lopt, a0)
-    lM, cos_a = M.fiber_length_and_cos_pennation(lopt * np.cos(a0), w)
+    w = M_muscle_curves.fiber_width(lopt, a0)
+    lM, cos_a = M_muscle_curves.fiber_length_and_cos_pennation(lopt * np.cos(a0), w)
     assert float(lM) == pytest.approx(lopt, rel=1e-15)
     assert float(cos_a) == pytest.approx(np.cos(a0), rel=1e-15)
-    assert float(M.cos_pennation_angle(lM, w)) == pytest.approx(np.cos(a0), rel=1e-14)
-    assert float(M.pennation_angle(lM, w)) == pytest.approx(a0, rel=1e-14)
+    assert float(M_muscle_curves.cos_pennation_angle(lM, w)) == pytest.approx(np.cos(a0), rel=1e-14)
+    assert float(M_muscle_curves.pennation_angle(lM, w)) == pytest.approx(a0, rel=1e-14)
     # No NaN for a zero-width fibre at zero length, in value or gradient.
-    g = jax.grad(lambda x: M.fiber_length_and_cos_pennation(x, 0.0)[1])(0.0)
+    g = jax.grad(lambda x: M_muscle_curves.fiber_length_and_cos_pennation(x, 0.0)[1])(0.0)
     assert np.isfinite(g)
 
 
@@ -108,27 +109,27 @@ def test_pennation_helpers():
 def test_curves_match_opensim(ref):
     tol = dict(rtol=1e-13, atol=1e-14)
     lM = ref["curve_lM_norm"]
-    np.testing.assert_allclose(M.active_force_length(lM), ref["curve_fL_w1"], **tol)
-    np.testing.assert_allclose(M.active_force_length(lM, 1.5), ref["curve_fL_w1.5"], **tol)
-    np.testing.assert_allclose(M.passive_force_length(lM, 0.7), ref["curve_fPE_e0.7"], **tol)
-    np.testing.assert_allclose(M.passive_force_length(lM, 0.6), ref["curve_fPE_e0.6"], **tol)
-    np.testing.assert_allclose(M.force_velocity(ref["curve_vM_norm"]), ref["curve_fV"], **tol)
-    np.testing.assert_allclose(M.force_velocity_inverse(ref["curve_fV_grid"]),
+    np.testing.assert_allclose(M_muscle_curves.active_force_length(lM), ref["curve_fL_w1"], **tol)
+    np.testing.assert_allclose(M_muscle_curves.active_force_length(lM, 1.5), ref["curve_fL_w1.5"], **tol)
+    np.testing.assert_allclose(M_muscle_curves.passive_force_length(lM, 0.7), ref["curve_fPE_e0.7"], **tol)
+    np.testing.assert_allclose(M_muscle_curves.passive_force_length(lM, 0.6), ref["curve_fPE_e0.6"], **tol)
+    np.testing.assert_allclose(M_muscle_curves.force_velocity(ref["curve_vM_norm"]), ref["curve_fV"], **tol)
+    np.testing.assert_allclose(M_muscle_curves.force_velocity_inverse(ref["curve_fV_grid"]),
                                ref["curve_fV_inverse"], **tol)
     for eT in (0.049, 0.033):
         lT = ref["curve_lT_norm"]
-        np.testing.assert_allclose(M.tendon_force_length(lT, eT), ref[f"curve_fT_e{eT:g}"], **tol)
-        np.testing.assert_allclose(M.tendon_force_length_derivative(lT, eT),
+        np.testing.assert_allclose(M_muscle_curves.tendon_force_length(lT, eT), ref[f"curve_fT_e{eT:g}"], **tol)
+        np.testing.assert_allclose(M_muscle_curves.tendon_force_length_derivative(lT, eT),
                                    ref[f"curve_dfT_e{eT:g}"], **tol)
-        np.testing.assert_allclose(M.tendon_force_length_inverse(ref["curve_fT_grid"], eT),
+        np.testing.assert_allclose(M_muscle_curves.tendon_force_length_inverse(ref["curve_fT_grid"], eT),
                                    ref[f"curve_fT_inverse_e{eT:g}"], **tol)
 
 
 def test_replaced_muscle_properties(ref):
     # What DeGrooteFregly2016Muscle.replaceMuscles gave the .osim's 72 muscles in OpenSim 4.6.
     assert ref["replaced_passive_strain"].shape == (72,)
-    np.testing.assert_array_equal(ref["replaced_passive_strain"], M.PASSIVE_STRAIN)
-    np.testing.assert_array_equal(ref["replaced_tendon_strain"], M.TENDON_STRAIN)
+    np.testing.assert_array_equal(ref["replaced_passive_strain"], M_muscle_curves.PASSIVE_STRAIN)
+    np.testing.assert_array_equal(ref["replaced_tendon_strain"], M_muscle_curves.TENDON_STRAIN)
     np.testing.assert_array_equal(ref["replaced_vmax"], 10.0)
     np.testing.assert_array_equal(ref["replaced_width_scale"], 1.0)
 

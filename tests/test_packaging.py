@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 
 import neckjax
-from neckjax import resources
-from neckjax.cli import main
+from neckjax.cli.commands import main
+from neckjax.params import resources
 
 REPO = Path(__file__).resolve().parent.parent
 CI = REPO / ".ci" / "run"
@@ -141,9 +141,9 @@ def test_import_is_light_and_names_resolve():
     assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
     for name in neckjax.__all__:
         assert getattr(neckjax, name) is not None, name
-    assert neckjax.load_model is neckjax.model.load_model
-    assert neckjax.Options is neckjax.simulate.Options
-    assert callable(neckjax.simulate.simulate)
+    assert neckjax.load_model is neckjax.model.build.load_model
+    assert neckjax.Options is neckjax.simulate.ode.Options
+    assert callable(neckjax.simulate.ode.simulate)
     with pytest.raises(AttributeError):
         neckjax.no_such_name  # noqa: B018
 
@@ -210,7 +210,7 @@ def test_import_osim_without_path_gives_the_packaged_tables(tmp_path, capsys):
 def test_simulate_example_option(capsys, monkeypatch):
     """``simulate --example NAME`` reads the packaged scenario; it and a SCENARIO path exclude
     each other; an unknown name is refused naming the known ones; --help lists them."""
-    import neckjax.io
+    import neckjax.params.tables
 
     seen = []
 
@@ -218,7 +218,7 @@ def test_simulate_example_option(capsys, monkeypatch):
         seen.append(Path(path))
         raise ValueError("stopped after reading the path")
 
-    monkeypatch.setattr(neckjax.io, "read_scenarios", stop)
+    monkeypatch.setattr(neckjax.params.tables, "read_scenarios", stop)
     assert main(["simulate", "--example", "posterior_impact", "--out", "unused"]) == 2
     assert seen == [resources.EXAMPLES_DIR / "posterior_impact.json"]
     capsys.readouterr()

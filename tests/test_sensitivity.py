@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from neckjax import analysis as A
-from neckjax import sensitivity as Se
-from neckjax.cohort_io import default_cohort_dir, read_cohort
-from neckjax.simulate import Options
+from neckjax.analysis import metrics as A
+from neckjax.fit import sensitivity as Se
+from neckjax.params.cohort_io import default_cohort_dir, read_cohort
+from neckjax.simulate.ode import Options
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def test_outputs_are_the_studys_impulse_shares(one_run):
     m, s = _single(st)
     y = np.asarray(jax.jit(lambda m: Se.run_outputs(m, s, st.options, jnp.asarray(st.weights[0]),
                                                    jnp.asarray(st.axes[0]), st.signs[0]))(m))
-    from neckjax.simulate import simulate
+    from neckjax.simulate.ode import simulate
 
     traj = jax.device_get(simulate(m, s, st.options))
     batch = jax.tree.map(lambda x: x[None], traj)

@@ -16,17 +16,17 @@ import numpy as np
 import pytest
 from conftest import DATA
 
-from neckjax import dynamics as D
 from neckjax import forces as F
-from neckjax.io import build_scenario
-from neckjax.model import scale_model
-from neckjax.simulate import simulate, simulate_batch, stack
+from neckjax.dynamics import rigid_body as D
+from neckjax.model.build import scale_model
+from neckjax.simulate.ode import simulate, simulate_batch, stack
+from neckjax.simulate.scenario import build_scenario
 
 TRAJ_TOL = 1e-4  # rad, every coordinate, every output sample over 300 ms
 CASES = {"passive": ["passive_posterior", "passive_lateral"], "rigid": ["rigid_posterior"],
          "compliant": ["compliant_posterior"],
          # the synthetic cohort's SYN03 relaxed lateral impact (its activation set and load), base geometry, 80
-         # rate-dependent ligaments: OpenSim's ExpressionBasedPointToPointForce with eq. 1-4 (neckjax.twin)
+         # rate-dependent ligaments: OpenSim's ExpressionBasedPointToPointForce with eq. 1-4 (neckjax.opensim.twin)
          "rate_ligaments": ["rigid_lateral_ligaments_rate"]}
 
 
@@ -129,7 +129,7 @@ def test_trajectory_gradients_equal_finite_differences(model):
 
 @pytest.mark.parametrize("muscles", ["rigid", pytest.param("compliant", marks=pytest.mark.slow)])
 def test_replayed_steps_give_the_checkpointed_gradient(model, muscles):
-    """The default adjoint (``neckjax.replay``: the accepted steps pulled back one by one) against
+    """The default adjoint (``neckjax.simulate.replay``: the accepted steps pulled back one by one) against
     diffrax's RecursiveCheckpointAdjoint: d loss / d (ligament and muscle factors, initial angles,
     load samples, activations) through a 60 ms impact with ligaments, float64, within 1e-10
     relative to the largest component (both are the derivative of the same discrete solution;

@@ -1,4 +1,4 @@
-"""Sled-test torso input (neckjax.torso): the sled pulse form, axes and units, the readings that are
+"""Sled-test torso input (neckjax.dynamics.torso): the sled pulse form, axes and units, the readings that are
 refused; the NBDL data's own conventions and their mapping to the model (data/nbdl-15g-frontal)."""
 
 import numpy as np
@@ -6,8 +6,8 @@ import pandas as pd
 import pytest
 from conftest import REPO
 
-from neckjax.torso import AXES, build_torso_motion
-from neckjax.validate import COLUMNS, G0, lowpass, read_subject, torso_spec
+from neckjax.dynamics.torso import AXES, build_torso_motion
+from neckjax.study.validate import COLUMNS, G0, lowpass, read_subject, torso_spec
 
 NBDL = REPO / "data" / "nbdl-15g-frontal" / "subjects"
 SUBJECTS = sorted(NBDL.glob("PID*.csv"))

@@ -5,11 +5,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from neckjax import cohort as C
-from neckjax.analysis import CONTRIBUTORS, PHASES, REFERENCE_JOINT, analyse_run
-from neckjax.cli import main
-from neckjax.cohort_io import default_cohort_dir, read_cohort
-from neckjax.study import run_study
+from neckjax.analysis.metrics import CONTRIBUTORS, PHASES, REFERENCE_JOINT, analyse_run
+from neckjax.cli.commands import main
+from neckjax.params.cohort_io import default_cohort_dir, read_cohort
+from neckjax.study import cohort as C
+from neckjax.study.runs import run_study
 
 
 @pytest.fixture(scope="module")
@@ -116,8 +116,8 @@ def test_rigid_moment_arms_are_autodiff_derivatives_of_length(one_subject):
     import jax
     import jax.numpy as jnp
 
-    from neckjax import simulate as S
-    from neckjax.simulate import Options
+    from neckjax.simulate import ode as S
+    from neckjax.simulate.ode import Options
 
     coh, res = one_subject
     j = res["topology"].joint_names.index(REFERENCE_JOINT)
@@ -169,7 +169,7 @@ def test_closure_is_reported(one_subject):
 def test_sweep_keeps_what_the_impulses_need(one_subject):
     """The sweep carries only some analysis samples off the device: with just those, analyse_run
     gives the study's rows exactly."""
-    from neckjax.sweep import IMPULSE_SAMPLE_KEYS
+    from neckjax.batch.lanes import IMPULSE_SAMPLE_KEYS
 
     coh, res = one_subject
     rows = []
@@ -197,7 +197,7 @@ def test_bad_cohort_stops_before_simulating(tmp_path, capsys):
 def test_runs_stay_in_their_plane(one_subject, model):
     """Must show: in the default (planar) study every coordinate outside a run's plane stays exactly
     at its initial value, and its speed exactly 0, at every output sample; the in-plane ones move."""
-    from neckjax.study import free_mask
+    from neckjax.study.runs import free_mask
 
     coh, res = one_subject
     traj, sc = res["trajectory"], res["scenarios"]
@@ -254,7 +254,7 @@ def _share_table(res):
 def _rounding_check(model, cohort, base):
     """Shares of ``base`` (rtol 1e-6, 8 lanes) against rtol 1e-8 (8 lanes) and against 2 lanes
     (rtol 1e-6): the largest move per condition, in percentage points."""
-    from neckjax.simulate import Options
+    from neckjax.simulate.ode import Options
 
     ref = _share_table(base)
     moves = {}

@@ -9,11 +9,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from neckjax import sweep as W
-from neckjax.cli import main
-from neckjax.io import build_scenario
-from neckjax.model import scale_model
-from neckjax.simulate import simulate_batch, stack
+from neckjax.batch import lanes as W_lanes
+from neckjax.cli.commands import main
+from neckjax.model.build import scale_model
+from neckjax.simulate.ode import simulate_batch, stack
+from neckjax.simulate.scenario import build_scenario
+from neckjax.sweep import chunks as W_chunks
+from neckjax.sweep import kept as W_kept
+from neckjax.sweep import plan as W_plan
+from neckjax.sweep import run as W
+from neckjax.sweep import spec as W_spec
+from neckjax.sweep import table as W_table
 
 
 def push(name, direction, peak=60.0):
@@ -32,12 +38,12 @@ def small_spec(**kw):
 
 
 def test_scale_points_grid_and_list():
-    g = W.scale_points({"grid": {"a": [1, 2], "b": [3, 4, 5]}})
+    g = W_spec.scale_points({"grid": {"a": [1, 2], "b": [3, 4, 5]}})
     assert len(g) == 6 and g[0] == {"a": 1.0, "b": 3.0} and g[1] == {"a": 1.0, "b": 4.0} and g[5] == {"a": 2.0, "b": 5.0}
-    assert W.scale_points(None) == [{}]
+    assert W_spec.scale_points(None) == [{}]
     for bad in ({"grid": {"a": []}}, {"list": [{"a": -1}]}, {"list": [{"a": True}]}, {"grid": {}}, {"both": 1}):
         with pytest.raises(ValueError):
-            W.scale_points(bad)
+            W_spec.scale_points(bad)
 
 
 def test_sweep_resumes_to_the_uninterrupted_table(model, tmp_path):
@@ -85,8 +91,8 @@ def test_rows_equal_direct_runs(model, tmp_path):
         # a batch as wide as the sweep's lanes (the width, not the other members, shapes the result)
         ms, ss = stack([m] * spec["lanes"]), stack([sc] * spec["lanes"])
         traj = simulate_batch(ms, ss, opt, model_batched=True)
-        out = jax.jit(lambda mm, s_, tr, o=opt: W.summarise(mm, s_, tr, o, False))(ms, ss, traj)
-        np.testing.assert_allclose(table.loc[i, list(W.PEAK_COLUMNS)].to_numpy(float), np.asarray(out["peaks"][0]),
+        out = jax.jit(lambda mm, s_, tr, o=opt: W_lanes.summarise(mm, s_, tr, o, False))(ms, ss, traj)
+        np.testing.assert_allclose(table.loc[i, list(W_table.PEAK_COLUMNS)].to_numpy(float), np.asarray(out["peaks"][0]),
                                    rtol=1e-12, atol=1e-15)
         assert table.loc[i, "solver_steps"] == int(traj.num_steps[0])
     # the scale factors matter: E_lin:ALL x3 changes the posterior run's peaks
@@ -95,7 +101,7 @@ def test_rows_equal_direct_runs(model, tmp_path):
 
 def test_solver_spec_reaches_the_options(model):
     spec = small_spec(solver={"name": "bosh3", "pcoeff": 0.4, "icoeff": 0.3, "rtol": 1e-5})
-    opt = W.make_plan(model, spec, log=lambda *a: None).options
+    opt = W_plan.make_plan(model, spec, log=lambda *a: None).options
     assert (opt.solver, opt.pcoeff, opt.icoeff, opt.rtol) == ("bosh3", 0.4, 0.3, 1e-5)
     c = opt.controller()
     assert (c.pcoeff, c.icoeff, c.rtol, c.atol) == (0.4, 0.3, 1e-5, opt.atol)
@@ -103,7 +109,7 @@ def test_solver_spec_reaches_the_options(model):
 
 def test_cast_to_float32(model):
     sc, _, _ = build_scenario(model, push("p", (-1.0, 0.0, 0.0)))
-    m32, s32 = W.cast(model, jnp.float32), W.cast(sc, jnp.float32)
+    m32, s32 = W_lanes.cast(model, jnp.float32), W_lanes.cast(sc, jnp.float32)
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves((m32, s32)) if jnp.issubdtype(x.dtype, jnp.floating))
     assert m32.topology == model.topology
 
@@ -147,31 +153,31 @@ def test_sweep_and_study_commands_make_one_host_device_per_core():
 def test_queue_order_balances_devices_and_lanes():
     # 8 impacts, 2 devices x 5 slots: the dearest first, each to the least loaded device with room
     costs = [100, 5000, 120, 4000, 900, 1000, 130, 110]
-    order, counts = W.queue_order(costs, ["x"] * 8, n_dev=2, slots=5)
+    order, counts = W_lanes.queue_order(costs, ["x"] * 8, n_dev=2, slots=5)
     assert sorted(order.tolist()) == list(range(10)) and counts.tolist() == [3, 5]
     # device 0: 5000, 900, then 100 once device 1 is full; the two padding slots (8, 9) last
     assert order.tolist() == [1, 4, 0, 8, 9, 3, 5, 6, 2, 7]
     # unknown costs: like keys together, the devices taking turns
-    order, counts = W.queue_order([None] * 8, list("abababab"), n_dev=2, slots=4)
+    order, counts = W_lanes.queue_order([None] * 8, list("abababab"), n_dev=2, slots=4)
     assert order.tolist() == [0, 4, 1, 5, 2, 6, 3, 7] and counts.tolist() == [4, 4]
     with pytest.raises(ValueError, match="do not fit"):
-        W.queue_order([None] * 9, ["x"] * 9, n_dev=2, slots=4)
+        W_lanes.queue_order([None] * 9, ["x"] * 9, n_dev=2, slots=4)
     # one device, 2 lanes: dearest first (5 | 4, then 3, 3, 3) ends at 10; the queue [5, 3, 3, 4, 3]
     # gives lane 0 5 + 4 and lane 1 3 + 3 + 3, both ending at 9
     costs = [5, 4, 3, 3, 3]
-    assert W._lane_finish([0, 1, 2, 3, 4], np.array(costs, float), 2) == (10.0, 8.0)
-    order, counts = W.queue_order(costs, ["x"] * 5, n_dev=1, slots=5, lanes=2)
-    assert W._lane_finish(order.tolist(), np.array(costs, float), 2) == (9.0, 9.0) and counts.tolist() == [5]
+    assert W_lanes._lane_finish([0, 1, 2, 3, 4], np.array(costs, float), 2) == (10.0, 8.0)
+    order, counts = W_lanes.queue_order(costs, ["x"] * 5, n_dev=1, slots=5, lanes=2)
+    assert W_lanes._lane_finish(order.tolist(), np.array(costs, float), 2) == (9.0, 9.0) and counts.tolist() == [5]
     # devices of 3 places: dearest first gives 9 + 4 + 1 | 5 + 4 + 1 (14 | 10); swapping 4 for 1 evens them out
     c = [9, 5, 4, 4, 1, 1]
-    devs = W._split_devices(np.array(c, float), 2, 3)
+    devs = W_lanes._split_devices(np.array(c, float), 2, 3)
     assert sorted(sum(c[j] for j in d) for d in devs) == [11, 13] and sorted(map(len, devs)) == [3, 3], devs
     # history: the same base run at the nearest computed scale point
-    plan = W.Plan(base_model=None, options=None, runs=[W.BaseRun("", c, None, None) for c in "ab"],
+    plan = W_plan.Plan(base_model=None, options=None, runs=[W_plan.BaseRun("", c, None, None) for c in "ab"],
                   points=[{}, {}, {}], scale_keys=())
     seen = {(0, 0): 10, (2, 0): 30, (0, 1): 7}
-    assert W.predicted_steps(plan, [0, 1, 4, 5], seen) == [10.0, 7.0, 30.0, 7.0]
-    assert W.predicted_steps(plan, [0, 1], {}, prior={"a": 5}) == [5.0, None]
+    assert W_chunks.predicted_steps(plan, [0, 1, 4, 5], seen) == [10.0, 7.0, 30.0, 7.0]
+    assert W_chunks.predicted_steps(plan, [0, 1], {}, prior={"a": 5}) == [5.0, None]
 
 
 def test_queue_order_does_not_change_results(model):
@@ -180,10 +186,10 @@ def test_queue_order_does_not_change_results(model):
     from jax.sharding import Mesh
 
     spec = small_spec()
-    plan = W.make_plan(model, spec, log=lambda *a: None)
+    plan = W_plan.make_plan(model, spec, log=lambda *a: None)
     mesh = Mesh(np.array(jax.devices()[:1]), ("batch",))
-    compiled, _ = W.compile_chunk(plan, 4, jnp.float64, mesh, False, 2)
-    run = lambda idx, k=4: jax.device_get(compiled(*W.chunk_inputs(plan, idx, jnp.float64),  # noqa: E731
+    compiled, _ = W_chunks.compile_chunk(plan, 4, jnp.float64, mesh, False, 2)
+    run = lambda idx, k=4: jax.device_get(compiled(*W_plan.chunk_inputs(plan, idx, jnp.float64),  # noqa: E731
                                                    np.array([k], np.int32)))
     a, b = run([0, 1, 2, 3]), run([3, 0, 1, 2])
     back = np.argsort([3, 0, 1, 2])
@@ -196,7 +202,7 @@ def test_queue_order_does_not_change_results(model):
     assert int(c["num_steps"][3]) == 0 and int(a["num_steps"][3]) > 0
     # 3 slots on 2 lanes: the summaries of the third slot are computed in a batch of the lane
     # width too (a remainder batch of width 1 rounds differently), so its place does not matter
-    compiled, _ = W.compile_chunk(plan, 3, jnp.float64, mesh, False, 2)
+    compiled, _ = W_chunks.compile_chunk(plan, 3, jnp.float64, mesh, False, 2)
     three = [run([0, 1, 2], k=3), run([1, 2, 0], k=3), run([2, 0, 1], k=3)]
     for perm, out in zip(([0, 1, 2], [1, 2, 0], [2, 0, 1]), three):
         back = np.argsort(perm)
@@ -207,12 +213,12 @@ def test_queue_order_does_not_change_results(model):
 def test_queue_equals_vmapped_groups(model):
     """Three runs queued on 2 lanes (a lane takes the third run when its first ends) give the
     trajectories of diffrax's own vmapped solve of width 2, bit for bit."""
-    from neckjax.refill import integrate_queue
+    from neckjax.simulate.refill import integrate_queue
 
     spec = small_spec()
-    plan = W.make_plan(model, spec, log=lambda *a: None)
+    plan = W_plan.make_plan(model, spec, log=lambda *a: None)
     idx = [0, 3, 4]
-    m, s = W.chunk_inputs(plan, idx, jnp.float64)
+    m, s = W_plan.chunk_inputs(plan, idx, jnp.float64)
     ts = np.asarray(s.ts[0])
     ys, ts_saved, result, steps = jax.jit(lambda m, s: integrate_queue(m, s, plan.options, 2, ts))(m, s)
     for j in range(3):
@@ -243,38 +249,38 @@ def test_kept_plan_is_the_built_plan(model, tmp_path):
     queue costs."""
     import shutil
 
-    from neckjax.cohort_io import default_cohort_dir
+    from neckjax.params.cohort_io import default_cohort_dir
 
     cohort = tmp_path / "cohort"
     shutil.copytree(default_cohort_dir(), cohort)
     spec = {"cohort": str(cohort), "subjects": ["SYN01"], "conditions": ["lateral_relaxed", "extension_cocontracted"]}
     was = jax.config.jax_compilation_cache_dir
     try:
-        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is False  # no cache: nothing kept
-        assert W._kept_dir() is None
+        assert W_kept.kept_plan(model, spec, log=lambda *a: None)[1] is False  # no cache: nothing kept
+        assert W_kept._kept_dir() is None
         jax.config.update("jax_compilation_cache_dir", str(tmp_path / "cache"))
         logs = []
-        a, loaded_a = W.kept_plan(model, spec, log=logs.append)
-        b, loaded_b = W.kept_plan(model, spec, log=logs.append)
+        a, loaded_a = W_kept.kept_plan(model, spec, log=logs.append)
+        b, loaded_b = W_kept.kept_plan(model, spec, log=logs.append)
         assert (loaded_a, loaded_b) == (False, True) and "built by an earlier call" in logs[-1]
         assert b.base_model is model and b.n_impacts == a.n_impacts == 2
-        for x, y in zip(jax.tree.leaves(W.chunk_inputs(a, [0, 1], jnp.float64)),
-                        jax.tree.leaves(W.chunk_inputs(b, [0, 1], jnp.float64))):
+        for x, y in zip(jax.tree.leaves(W_plan.chunk_inputs(a, [0, 1], jnp.float64)),
+                        jax.tree.leaves(W_plan.chunk_inputs(b, [0, 1], jnp.float64))):
             assert np.array_equal(np.asarray(x), np.asarray(y))
         assert [r.run.condition for r in b.runs] == ["lateral_relaxed", "extension_cocontracted"]
         assert np.array_equal(b.runs[1].run.activation, a.runs[1].run.activation)
         # another cohort: another key
         subjects = cohort / "subjects.csv"
         subjects.write_text(subjects.read_text() + "\n")  # other bytes, the same subjects
-        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is False
-        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is True
+        assert W_kept.kept_plan(model, spec, log=lambda *a: None)[1] is False
+        assert W_kept.kept_plan(model, spec, log=lambda *a: None)[1] is True
         for f in (tmp_path / "cache" / "sweeps").glob("plan-*.pkl"):
             f.write_bytes(b"not a plan")
-        assert W.kept_plan(model, spec, log=lambda *a: None)[1] is False
+        assert W_kept.kept_plan(model, spec, log=lambda *a: None)[1] is False
         # the steps of a call: the next call's costs
-        assert W.remembered_steps("abc") == {}
-        W.remember_steps("abc", {(0, 1): 1200, (2, 0): 40})
-        assert W.remembered_steps("abc") == {(0, 1): 1200, (2, 0): 40}
+        assert W_kept.remembered_steps("abc") == {}
+        W_kept.remember_steps("abc", {(0, 1): 1200, (2, 0): 40})
+        assert W_kept.remembered_steps("abc") == {(0, 1): 1200, (2, 0): 40}
     finally:
         jax.config.update("jax_compilation_cache_dir", was)
 

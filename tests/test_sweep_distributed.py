@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from neckjax import sweep as W
+from neckjax.sweep import run as W
 
 sys.path.insert(0, os.path.dirname(__file__))
 from test_sweep import small_spec  # noqa: E402

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from conftest import DATA
 
-from neckjax.io import build_scenario
-from neckjax.simulate import simulate
-from neckjax.torso import TORSO_COORDINATES, base_motion, build_torso_motion, channels, rotation
+from neckjax.dynamics.torso import TORSO_COORDINATES, base_motion, build_torso_motion, channels, rotation
+from neckjax.simulate.ode import simulate
+from neckjax.simulate.scenario import build_scenario
 
 TRAJ_TOL = 1e-4  # rad, every coordinate and output sample (observed ~1e-11)
 

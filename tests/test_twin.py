@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from neckjax.forces.external import load_force
-from neckjax.twin import LOAD_EDGE, _zero_outside
+from neckjax.opensim.twin import LOAD_EDGE, _zero_outside
 
 
 def _piecewise_linear_extrapolated(x, xs, ys):

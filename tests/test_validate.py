@@ -5,8 +5,8 @@ import pandas as pd
 import pytest
 from conftest import REPO
 
-from neckjax.cli import main
-from neckjax.validate import HEAD_CHANNELS, score_channel
+from neckjax.cli.commands import main
+from neckjax.study.validate import HEAD_CHANNELS, score_channel
 
 SUBJECT = REPO / "data" / "nbdl-15g-frontal" / "subjects" / "PID1636.csv"
 

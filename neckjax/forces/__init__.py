@@ -16,9 +16,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .. import kinematics as K
-from ..model import Model
-from . import bushing, external, gravity, ligament  # noqa: F401
+from ..kinematics import chain as K
+from ..model.build import Model
+from . import (
+    bushing,
+    external,
+    gravity,
+    ligament,  # noqa: F401
+)
 
 __all__ = ["path_generalized_forces", "point_generalized_forces", "gravity_generalized_forces",
            "bushing_generalized_forces", "bushing_deflections", "body_coms", "potential_energy"]

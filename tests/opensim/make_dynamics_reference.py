@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
-from neckjax import twin
+from neckjax.opensim import twin
 
 OUT = Path(__file__).resolve().parent.parent / "data" / "opensim_dynamics.npz"
 N = 48

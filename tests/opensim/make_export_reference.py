@@ -19,16 +19,16 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import neckjax  # noqa: E402
-from neckjax import twin  # noqa: E402
-from neckjax.export_osim import export_osim  # noqa: E402
-from neckjax.model import scale_model  # noqa: E402
+from neckjax.model.build import scale_model  # noqa: E402
+from neckjax.opensim import twin  # noqa: E402
+from neckjax.opensim.export import export_osim  # noqa: E402
 
 DIR = Path(__file__).resolve().parent.parent / "data" / "export"
 N_POSES, POSE_RANGE, SEED = 30, 0.3, 0
 
 
 def opensim_lengths(path, names, ligaments, muscles, poses):
-    osim = twin._osim()
+    osim = twin.opensim_module()
     m = osim.Model(str(path))
     s = m.initSystem()
     fs, ms = m.getForceSet(), m.getMuscles()
@@ -59,7 +59,7 @@ def main(cases):
                                                 coordinate_names=list(t.coordinate_names))
         np.savez_compressed(path.with_suffix(".npz"), ts=ts, q=q, u=u, coordinates=np.array(t.coordinate_names),
                             poses=poses, ligament_length=lig_len, muscle_length=mus_len, accuracy=1e-9,
-                            wall_s=wall, opensim_version=np.array(twin._osim().GetVersion()))
+                            wall_s=wall, opensim_version=np.array(twin.opensim_module().GetVersion()))
         print(f"{path.stem}: {wall:.1f} s in OpenSim")
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neckjax import twin
+from neckjax.opensim import twin
 
 OUT = Path(__file__).resolve().parent.parent / "data" / "opensim_kinematics.npz"
 N_POSES = 300
@@ -40,7 +40,7 @@ def main():
             V[i, k] = mu.getLengtheningSpeed(s)
     np.savez_compressed(OUT, coordinates=np.array(names), bodies=np.array(bodies), muscles=np.array(muscles),
                         q=q, u=u, R=R, p=p, skull_com=com, muscle_length=L, muscle_speed=V,
-                        opensim_version=np.array(twin._osim().GetVersion()))
+                        opensim_version=np.array(twin.opensim_module().GetVersion()))
     print(f"wrote {OUT} ({OUT.stat().st_size / 1024:.0f} kB)")
 
 

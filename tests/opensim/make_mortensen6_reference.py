@@ -17,8 +17,8 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from neckjax import twin  # noqa: E402
-from neckjax.coupled import load_coupled_model  # noqa: E402
+from neckjax.model.coupled import load_coupled_model  # noqa: E402
+from neckjax.opensim import twin  # noqa: E402
 
 DIR = Path(__file__).resolve().parent.parent / "data" / "mortensen6"
 
@@ -38,7 +38,7 @@ def main(cases):
         ts, qf, uf, wall = twin.simulate_twin(run, accuracy=1e-9, coordinate_names=list(full),
                                               keep_couplers=True, locked=())
         np.savez_compressed(path.with_suffix(".npz"), ts=ts, q=qf, u=uf, coordinates=np.array(full),
-                            wall_s=wall, accuracy=1e-9, opensim_version=np.array(twin._osim().GetVersion()))
+                            wall_s=wall, accuracy=1e-9, opensim_version=np.array(twin.opensim_module().GetVersion()))
         print(f"{path.stem}: {wall:.1f} s in OpenSim")
 
 

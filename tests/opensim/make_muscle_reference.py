@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import opensim as osim
 
-from neckjax.resources import DEFAULT_OSIM
+from neckjax.params.resources import DEFAULT_OSIM
 
 OUT = Path(__file__).resolve().parents[1] / "data" / "opensim_muscle_reference.npz"
 OSIM = DEFAULT_OSIM

@@ -6,7 +6,7 @@ the ground joint (spine_tx spine_ty spine_tz gndpitch gndroll gndyaw).
 Needs the opensim extra. Run from the repository root:
     python tests/opensim/make_torso_reference.py [CASE ...]
 The torso motion of each scenario is one segment of linear accelerations (see
-``neckjax.twin.prescribe_torso``); RungeKuttaMerson at accuracy 1e-9, output at 1 kHz.
+``neckjax.opensim.twin.prescribe_torso``); RungeKuttaMerson at accuracy 1e-9, output at 1 kHz.
 """
 
 import json
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from neckjax import twin
-from neckjax.torso import TORSO_COORDINATES
+from neckjax.dynamics.torso import TORSO_COORDINATES
+from neckjax.opensim import twin
 
 DIR = Path(__file__).resolve().parent.parent / "data" / "torso"
 
@@ -30,7 +30,7 @@ def main(cases):
         names = twin.free_coordinates(m) + list(TORSO_COORDINATES)
         ts, q, u, wall = twin.simulate_twin(spec, accuracy=1e-9, coordinate_names=names)
         np.savez_compressed(path.with_suffix(".npz"), ts=ts, q=q, u=u, coordinates=np.array(names),
-                            wall_s=wall, accuracy=1e-9, opensim_version=np.array(twin._osim().GetVersion()))
+                            wall_s=wall, accuracy=1e-9, opensim_version=np.array(twin.opensim_module().GetVersion()))
         print(f"{path.stem}: {wall:.1f} s in OpenSim")
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from neckjax import twin
+from neckjax.opensim import twin
 
 DIR = Path(__file__).resolve().parent.parent / "data" / "twin"
 
@@ -33,7 +33,7 @@ def main(cases):
             qs = dict(spec, model=dict(opts, ligament_rate=False))
             extra["q_quasi_static"] = twin.simulate_twin(qs, accuracy=1e-9)[1]
         np.savez_compressed(path.with_suffix(".npz"), ts=ts, q=q, u=u, coordinates=np.array(twin.free_coordinates(m)),
-                            wall_s=wall, accuracy=1e-9, opensim_version=np.array(twin._osim().GetVersion()), **extra)
+                            wall_s=wall, accuracy=1e-9, opensim_version=np.array(twin.opensim_module().GetVersion()), **extra)
         print(f"{path.stem}: {wall:.1f} s in OpenSim")
 
 

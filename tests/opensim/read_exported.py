@@ -18,7 +18,7 @@ import numpy as np
 import opensim as osim
 
 import neckjax
-from neckjax import twin
+from neckjax.opensim import twin
 
 
 def main(model_path, poses_path, out_path, scenario_path=None):

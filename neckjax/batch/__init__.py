@@ -1,0 +1,1 @@
+"""Batched integration over devices: the sharded per-impact kernel, queues and lanes."""

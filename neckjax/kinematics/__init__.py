@@ -1,0 +1,26 @@
+"""Forward kinematics of the tree: frames, points, path lengths, moment arms, Jacobians."""
+
+from .chain import (  # noqa: F401
+    Q,
+    body_jacobians,
+    body_points,
+    body_velocities,
+    forward_kinematics,
+    frames_and_axes,
+    gather,
+    joint_rotation,
+    ligament_lengths,
+    ligament_lengths_and_speeds,
+    ligament_lengths_from_frames,
+    ligament_moment_arms,
+    muscle_lengths,
+    muscle_lengths_and_speeds,
+    muscle_moment_arms,
+    path_lengths_from_frames,
+    point_wrenches,
+    points_and_velocities,
+    scatter_sum,
+    skull_com,
+    tree_paths,
+    velocity,
+)

@@ -1,0 +1,1 @@
+"""The OpenSim twin and the .osim export (the optional opensim extra)."""

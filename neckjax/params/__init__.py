@@ -1,0 +1,1 @@
+"""Parameter tables: reading the CSV tables and poses, importing an OpenSim .osim, cohort tables."""

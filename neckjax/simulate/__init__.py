@@ -1,0 +1,26 @@
+"""Integration: options, state, scenario building, the vector field, the solve, the replay adjoint,
+lane queues, the coupled variant, trajectory tables."""
+
+from .ode import (  # noqa: F401
+    ADJOINTS,
+    ElementForces,
+    ElementKinematics,
+    MAX_CONTRACTION_VELOCITY,
+    MUSCLE_MODES,
+    Options,
+    SOLVER_NAMES,
+    Scenario,
+    State,
+    Trajectory,
+    accelerations,
+    body_wrenches,
+    element_forces,
+    element_kinematics,
+    generalized_forces,
+    initial_state,
+    make_solver,
+    simulate,
+    simulate_batch,
+    stack,
+    vector_field,
+)

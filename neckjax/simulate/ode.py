@@ -1,0 +1,460 @@
+"""Forward simulation with diffrax: the vector field, ``simulate`` and ``simulate_batch``.
+
+The vector field reads as the pipeline: kinematics -> forces -> dynamics.
+
+    State(q, u, fiber)     diffrax's y: coordinates (rad), speeds (rad/s), and for compliant
+                           tendons the normalised tendon forces (1)
+    args = (model, scenario, options)
+
+``options`` (:class:`Options`) is static: which force elements are on and how. ``model`` and
+``scenario`` are array pytrees: ``simulate_batch`` vmaps over either or both in one compiled
+call. Solver failures are returned per run (``Trajectory.result``), never raised.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import TYPE_CHECKING
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .. import forces as F
+from ..core.spatial import safe_norm
+from ..dynamics import rigid_body as dynamics
+from ..dynamics import torso as torso_lib
+from ..dynamics.torso import TorsoMotion, base_motion
+from ..forces import muscle as muscle_law
+from ..forces.ligament import ligament_force
+from ..kinematics import chain as K
+from ..model.build import Model
+
+if TYPE_CHECKING:
+    import diffrax
+
+MUSCLE_MODES = ("none", "rigid", "compliant")
+ADJOINTS = ("replay", "checkpoint")
+MAX_CONTRACTION_VELOCITY = 10.0  # l_opt/s, as DeGrooteFregly2016Muscle.replaceMuscles sets it
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    """Static simulation options (a change recompiles).
+
+    Attributes:
+        muscles: "none", "rigid" (inextensible tendons) or "compliant" (explicit tendon-force state).
+        ligaments: the 80 ligament elements on/off.
+        bushings: the .osim's rotational bushings on/off (off by default, as in the paper).
+        gravity: gravity on/off.
+        log_base: base of the logarithm in the ligament rate law (eq. 4): math.e (default) or 10.
+        smooth_ligaments: the C1-smooth ligament law (for gradient-based fitting).
+        ligament_rate: the rate factor of eq. 4 on (default); off = quasi-static ligaments (m_rate = 0).
+        load_frame: "ground" or "body": the frame the external force is given in.
+        load_body: index of the body the external load acts on.
+        free_torso: the torso is a free body (6 DOF) instead of fixed to ground.
+        rtol, atol: step-size controller tolerances; max_steps: the solver's step budget.
+        pcoeff, icoeff: the PID step-size controller's coefficients (diffrax's; the default 0, 1
+            is its integral controller).
+        solver: "tsit5" (default), "bosh3", "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
+        dt0: first step (s). Explicit rather than diffrax's estimate, whose trial evaluation put
+            NaNs into reverse-mode gradients; 1e-5 s is below this model's stability limit.
+        adjoint: how reverse mode goes through the solver: "replay" (default; the accepted steps
+            only, ``neckjax.simulate.replay``) or "checkpoint" (diffrax's ``RecursiveCheckpointAdjoint``
+            with every step stored). Both give the derivative of the same discrete solution;
+            "replay" needs an explicit solver (with "kvaerno5" the checkpointed adjoint is used).
+    """
+
+    muscles: str = "rigid"
+    ligaments: bool = True
+    bushings: bool = False
+    gravity: bool = True
+    log_base: float = math.e
+    smooth_ligaments: bool = False
+    ligament_rate: bool = True
+    load_frame: str = "ground"
+    load_body: int = 8
+    free_torso: bool = False
+    rtol: float = 1e-6
+    atol: float = 1e-8
+    max_steps: int = 30_000
+    pcoeff: float = 0.0
+    icoeff: float = 1.0
+    solver: str = "tsit5"
+    dt0: float = 1e-5
+    adjoint: str = "replay"
+
+    def __post_init__(self):
+        if self.muscles not in MUSCLE_MODES:
+            raise ValueError(f"muscles must be one of {MUSCLE_MODES}, got {self.muscles!r}")
+        if self.load_frame not in ("ground", "body"):
+            raise ValueError(f"load frame must be 'ground' or 'body', got {self.load_frame!r}")
+        if self.log_base not in (math.e, 10.0, 10):
+            raise ValueError(f"log_base must be e or 10, got {self.log_base!r}")
+        if self.solver not in SOLVER_NAMES:
+            raise ValueError(f"solver must be one of {SOLVER_NAMES}, got {self.solver!r}")
+        if self.adjoint not in ADJOINTS:
+            raise ValueError(f"adjoint must be one of {ADJOINTS}, got {self.adjoint!r}")
+        if not (self.pcoeff >= 0 and self.icoeff > 0):
+            raise ValueError(f"the step-size controller needs pcoeff >= 0 and icoeff > 0, got {self.pcoeff}, "
+                             f"{self.icoeff}")
+
+    def controller(self) -> diffrax.PIDController:
+        """The step-size controller these options select."""
+        import diffrax
+
+        return diffrax.PIDController(rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff)
+
+
+class State(eqx.Module):
+    q: Float[Array, " n_dof"]
+    u: Float[Array, " n_dof"]
+    fiber: Float[Array, " n_fiber"]  # normalised tendon forces (compliant) or shape (0,)
+    torso: Float[Array, "13"] | None = None  # free torso: position, quaternion, spatial velocity
+
+
+class Scenario(eqx.Module):
+    """Inputs of one run (arrays; batch them with a leading axis)."""
+
+    q0: Float[Array, " n_dof"]  # rad
+    u0: Float[Array, " n_dof"]  # rad/s
+    activation: Float[Array, " n_muscles"]  # 1, constant in time
+    fiber_damping: Float[Array, ""]  # 1
+    load_t: Float[Array, " n_samples"]  # s, non-decreasing
+    load_force: Float[Array, "n_samples 3"]  # N
+    load_point: Float[Array, "3"]  # m, in the load body's frame
+    free: Float[Array, " n_dof"]  # 1 = free, 0 = locked at q0
+    ts: Float[Array, " n_out"]  # output times, s (ts[0] = start)
+    torso: TorsoMotion | None = None  # prescribed torso motion (neckjax.dynamics.torso); None: fixed torso
+    torso_state0: Float[Array, "13"] | None = None  # free torso (Options.free_torso): initial state
+
+
+class Trajectory(eqx.Module):
+    ts: Float[Array, "*batch n_out"]
+    q: Float[Array, "*batch n_out n_dof"]
+    u: Float[Array, "*batch n_out n_dof"]
+    fiber: Float[Array, "*batch n_out n_fiber"]
+    result: Array  # per run: 0 successful, 1 max_steps reached, 2 other solver failure
+    num_steps: Array
+    torso: Float[Array, "*batch n_out 13"] | None = None  # free torso states (neckjax.dynamics.torso)
+
+    @property
+    def ok(self):
+        return np.asarray(self.result) == 0
+
+
+# --- stage functions ----------------------------------------------------------------------------
+
+class ElementKinematics(eqx.Module):
+    """Where the force elements are and how fast they lengthen, at one state (ground frame).
+
+    ``muscle_length`` etc. are what the force laws read; the rest is what maps element forces
+    to generalized forces (``J``, the points and unit vectors the forces act along).
+    """
+
+    R: Array  # (n_bodies, 3, 3)
+    o: Array  # (n_bodies, 3) body origins, m
+    J: Array  # (n_bodies, 6, n_dof) body Jacobians (angular; origin velocity)
+    twist: Array  # (n_bodies, 6) = J u
+    axis: Array  # (n_dof, 3) world axis of each dof times its slope
+    center: Array  # (n_dof, 3) origin of each dof's joint frame, m
+    muscle_length: Array  # (n_muscles,) m
+    muscle_speed: Array  # (n_muscles,) m/s, lengthening positive
+    seg_point_a: Array  # (n_segments, 3) m, first point of each path segment
+    seg_point_b: Array  # (n_segments, 3) m
+    seg_dir: Array  # (n_segments, 3) unit vector a -> b
+    ligament_length: Array  # (n_ligaments,) m
+    ligament_speed: Array  # (n_ligaments,) m/s
+    lig_point_1: Array  # (n_ligaments, 3)
+    lig_point_2: Array  # (n_ligaments, 3)
+    lig_dir: Array  # (n_ligaments, 3) unit vector 1 -> 2
+    com: Array  # (n_bodies, 3) mass centres, m
+    load_point: Array  # (3,) m
+    bushing_angle: Array  # (n_bushings, 3) rad, body-fixed XYZ of R1^T R2 (empty when bushings are off)
+    bushing_rate: Array  # (n_bushings, 3) rad/s
+    bushing_N: Array  # (n_bushings, 3, 3) angle rates per angular velocity of 2 in 1, in 2's frame
+
+
+def _unit(d):
+    L = safe_norm(d)
+    return L, d / jnp.where(L > 0, L, 1.0)[..., None]
+
+
+def _bushing_N(theta):
+    """Simbody calcNForBodyXYZInBodyFrame: theta_dot = N(theta) w (w in the rotated frame)."""
+    s1, c1 = jnp.sin(theta[..., 1]), jnp.cos(theta[..., 1])
+    c1 = jnp.where(jnp.abs(c1) < 1e-12, 1e-12, c1)  # gimbal lock: finite, so reverse mode stays NaN-free
+    s2, c2 = jnp.sin(theta[..., 2]), jnp.cos(theta[..., 2])
+    z, one = jnp.zeros_like(s1), jnp.ones_like(s1)
+    return jnp.stack([jnp.stack([c2 / c1, -s2 / c1, z], -1),
+                      jnp.stack([s2, c2, z], -1),
+                      jnp.stack([-s1 * c2 / c1, s1 * s2 / c1, one], -1)], -2)
+
+
+def element_kinematics(model: Model, scenario: Scenario, options: Options, q, u) -> ElementKinematics:
+    """Kinematics stage: frames, Jacobians, path lengths and lengthening speeds (one tree pass)."""
+    t = model.topology
+    R, o, W, C = K.frames_and_axes(model, q)
+    J = K.body_jacobians(t, o, W, C)
+    twist = jnp.einsum("bsk,k->bs", J, u)
+    # muscles: straight segments between path points
+    x, v = K.points_and_velocities(R, o, twist, t.point_body, model.muscles.points)
+    a = tuple(s[0] for s in t.segments)
+    b = tuple(s[1] for s in t.segments)
+    owner = tuple(t.point_muscle[s[0]] for s in t.segments)
+    xa, xb = K.gather(a, x), K.gather(b, x)
+    seg_len, seg_dir = _unit(xb - xa)
+    seg_speed = jnp.sum(seg_dir * (K.gather(b, v) - K.gather(a, v)), axis=-1)
+    nm = len(t.muscle_names)
+    # ligaments
+    b1 = tuple(i for i, _ in t.ligament_bodies)
+    b2 = tuple(j for _, j in t.ligament_bodies)
+    if t.ligament_names:
+        x1, v1 = K.points_and_velocities(R, o, twist, b1, model.ligaments.p1)
+        x2, v2 = K.points_and_velocities(R, o, twist, b2, model.ligaments.p2)
+        lig_len, lig_dir = _unit(x2 - x1)
+        lig_speed = jnp.sum(lig_dir * (v2 - v1), axis=-1)
+    else:
+        x1 = x2 = lig_dir = jnp.zeros((0, 3), dtype=q.dtype)
+        lig_len = lig_speed = jnp.zeros((0,), dtype=q.dtype)
+    com = jnp.einsum("nij,nj->ni", R, model.bodies.com) + o
+    lb = options.load_body
+    load_point = R[lb] @ scenario.load_point + o[lb]
+    # bushings: deflection of frame 2 in frame 1 and its rate
+    if options.bushings and t.bushing_names:
+        i1 = jnp.asarray([i for i, _ in t.bushing_bodies], dtype=jnp.int32)
+        i2 = jnp.asarray([j for _, j in t.bushing_bodies], dtype=jnp.int32)
+        theta = F.bushing.deflection(R[i1], R[i2])
+        N = _bushing_N(theta)
+        w_rel = jnp.einsum("nji,nj->ni", R[i2], twist[i2, :3] - twist[i1, :3])  # in frame 2
+        theta_dot = jnp.einsum("nij,nj->ni", N, w_rel)
+    else:
+        theta = theta_dot = jnp.zeros((0, 3), dtype=q.dtype)
+        N = jnp.zeros((0, 3, 3), dtype=q.dtype)
+    return ElementKinematics(
+        R=R, o=o, J=J, twist=twist, axis=W, center=C,
+        muscle_length=K.scatter_sum(owner, seg_len, nm),
+        muscle_speed=K.scatter_sum(owner, seg_speed, nm),
+        seg_point_a=xa, seg_point_b=xb, seg_dir=seg_dir,
+        ligament_length=lig_len, ligament_speed=lig_speed, lig_point_1=x1, lig_point_2=x2, lig_dir=lig_dir,
+        com=com, load_point=load_point, bushing_angle=theta, bushing_rate=theta_dot, bushing_N=N)
+
+
+class ElementForces(eqx.Module):
+    """Forces of every element at one state (the analysis reads these)."""
+
+    muscle: muscle_law.MuscleForces | None  # tendon force and its active/passive parts, N
+    ligament: Array  # (n_ligaments,) tension, N (zeros when ligaments are off)
+    bushing: Array  # (n_bushings, 3) generalized forces on the deflection angles, N m
+    gravity: Array  # (n_bodies, 3) weight of each body, N, ground
+    external: Array  # (3,) external force, N, ground
+    fiber_rate: Array  # (n_fiber,) d fT / dt of compliant tendons (empty otherwise)
+
+
+def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: ElementKinematics,
+                   fiber, base_R=None) -> ElementForces:
+    """Forces stage: every force law at the element kinematics ``kin``.
+
+    ``base_R``: orientation of a free torso (the kinematics are then in its frame); a prescribed
+    torso motion's is read from the scenario.
+    """
+    M, L = model.muscles, model.ligaments
+    dt = kin.com.dtype
+    mf, fiber_rate = None, jnp.zeros_like(fiber)
+    if options.muscles != "none":
+        common = (M.max_isometric_force, M.optimal_fiber_length, M.tendon_slack_length,
+                  M.pennation_angle_at_optimal, MAX_CONTRACTION_VELOCITY, kin.muscle_length,
+                  kin.muscle_speed, scenario.activation)
+        if options.muscles == "rigid":
+            mf = muscle_law.rigid_tendon_force(*common, fiber_damping=scenario.fiber_damping)
+        else:
+            mf, fiber_rate = muscle_law.compliant_tendon(*common, fiber, fiber_damping=scenario.fiber_damping)
+    if options.ligaments:
+        m_rate = L.m_rate if options.ligament_rate else jnp.zeros_like(L.m_rate)
+        lig = ligament_force(kin.ligament_length, kin.ligament_speed, L.rest_length, L.area, L.toe_strain,
+                             L.E_toe, L.E_lin, m_rate, log_base=options.log_base, smooth=options.smooth_ligaments)
+    else:
+        lig = jnp.zeros_like(kin.ligament_length)
+    if options.bushings and model.topology.bushing_names:
+        bus = F.bushing.bushing_torque(kin.bushing_angle, kin.bushing_rate, model.bushings.stiffness,
+                                       model.bushings.damping)
+    else:
+        bus = jnp.zeros_like(kin.bushing_angle)
+    g = model.gravity
+    f = F.external.load_force(t, scenario.load_t, scenario.load_force)
+    if scenario.torso is not None or base_R is not None:  # the kinematics are in the moving torso's frame
+        R0 = base_R if base_R is not None else base_motion(scenario.torso, t)[0]
+        g = R0.T @ g
+        f = f if options.load_frame == "body" else R0.T @ f
+    grav = (model.bodies.mass[:, None] * g[None, :] if options.gravity
+            else jnp.zeros((len(model.topology.body_names), 3), dtype=dt))
+    ext = kin.R[options.load_body] @ f if options.load_frame == "body" else f
+    return ElementForces(muscle=mf, ligament=lig, bushing=bus, gravity=grav, external=ext, fiber_rate=fiber_rate)
+
+
+def body_wrenches(model: Model, options: Options, kin: ElementKinematics, forces: ElementForces):
+    """Wrench (moment about the body origin; force) of every element on every body, (n_bodies, 6)."""
+    t = model.topology
+    nb = len(t.body_names)
+    W = jnp.zeros((nb, 6), dtype=kin.com.dtype)
+    if forces.muscle is not None:
+        owner = tuple(t.point_muscle[s[0]] for s in t.segments)
+        f = K.gather(owner, forces.muscle.total)[:, None] * kin.seg_dir  # pulls point a towards b
+        W = W + K.point_wrenches(kin.o, tuple(t.point_body[s[0]] for s in t.segments), kin.seg_point_a, f, nb)
+        W = W + K.point_wrenches(kin.o, tuple(t.point_body[s[1]] for s in t.segments), kin.seg_point_b, -f, nb)
+    if options.ligaments and t.ligament_names:
+        f = forces.ligament[:, None] * kin.lig_dir
+        W = W + K.point_wrenches(kin.o, tuple(i for i, _ in t.ligament_bodies), kin.lig_point_1, f, nb)
+        W = W + K.point_wrenches(kin.o, tuple(j for _, j in t.ligament_bodies), kin.lig_point_2, -f, nb)
+    W = W + K.point_wrenches(kin.o, tuple(range(nb)), kin.com, forces.gravity, nb)
+    W = W + K.point_wrenches(kin.o, (options.load_body,), kin.load_point[None], forces.external[None], nb)
+    if options.bushings and t.bushing_names:
+        # couple on body 2 (ground frame): R2 N^T f, and its opposite on body 1 (Simbody LinearBushing)
+        i1 = jnp.asarray([i for i, _ in t.bushing_bodies], dtype=jnp.int32)
+        i2 = jnp.asarray([j for _, j in t.bushing_bodies], dtype=jnp.int32)
+        m2 = jnp.einsum("nij,nkj,nk->ni", kin.R[i2], kin.bushing_N, forces.bushing)
+        z = jnp.zeros_like(m2)
+        W = W + jax.ops.segment_sum(jnp.concatenate([m2, z], -1), i2, num_segments=nb)
+        W = W - jax.ops.segment_sum(jnp.concatenate([m2, z], -1), i1, num_segments=nb)
+    return W
+
+
+def generalized_forces(model: Model, options: Options, scenario: Scenario, t, q, u, fiber):
+    """Sum of the generalized forces of every active element (n_dof,): tau = sum_b J_b^T W_b."""
+    kin = element_kinematics(model, scenario, options, q, u)
+    forces = element_forces(model, options, scenario, t, kin, fiber)
+    return jnp.einsum("bsk,bs->k", kin.J, body_wrenches(model, options, kin, forces))
+
+
+def vector_field(t, y: State, args):
+    """kinematics -> forces -> dynamics."""
+    model, scenario, options = args
+    if options.free_torso:
+        return _free_torso_vector_field(t, y, model, scenario, options)
+    qdd, _, forces, _ = accelerations(t, y, model, scenario, options)
+    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate)
+
+
+def accelerations(t, y: State, model, scenario, options):
+    """q̈ of a fixed or prescribed torso, with the element kinematics, forces and body wrenches
+    it came from (the vector field's stages, for outputs that need them: ``neckjax.analysis.head``)."""
+    kin = element_kinematics(model, scenario, options, y.q, y.u)
+    forces = element_forces(model, options, scenario, t, kin, y.fiber)
+    W = body_wrenches(model, options, kin, forces)
+    tau = jnp.einsum("bsk,bs->k", kin.J, W)
+    if scenario.torso is None:
+        qdd = dynamics.jacobian_dynamics(model, kin.R, kin.o, kin.J, kin.axis, kin.center, y.u, tau, free=scenario.free)
+    else:
+        _, base_v, base_a = base_motion(scenario.torso, t)
+        qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=base_v, base_a=base_a)
+    return qdd, kin, forces, W
+
+
+def _free_torso_vector_field(t, y: State, model, scenario, options):
+    """The same stages with a free torso: in its frame, its own equation in the floating-base ABA."""
+    R0 = torso_lib.quaternion_rotation(y.torso[3:7])
+    kin = element_kinematics(model, scenario, options, y.q, y.u)
+    forces = element_forces(model, options, scenario, t, kin, y.fiber, base_R=R0)
+    W = body_wrenches(model, options, kin, forces)
+    tau = jnp.einsum("bsk,bs->k", kin.J, W)
+    qdd, base_a = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=y.torso[7:],
+                               base_f=torso_lib.base_wrench(kin.o, W))
+    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate,
+                 torso=torso_lib.free_derivative(y.torso, base_a))
+
+
+def initial_state(model: Model, options: Options, scenario: Scenario) -> State:
+    """Initial state: q0, u0, and compliant tendons in equilibrium (as OpenSim's equilibrateMuscles)."""
+    q0, u0 = scenario.q0, scenario.u0 * scenario.free
+    if options.free_torso and scenario.torso_state0 is None:
+        raise ValueError("a free torso needs the scenario's torso_state0 (build it with build_scenario)")
+    x0 = scenario.torso_state0 if options.free_torso else None
+    if options.muscles != "compliant":
+        return State(q=q0, u=u0, fiber=jnp.zeros((0,), dtype=q0.dtype), torso=x0)
+    M = model.muscles
+    lMT, vMT = K.muscle_lengths_and_speeds(model, q0, u0)
+    eq = muscle_law.compliant_tendon_equilibrium(
+        M.optimal_fiber_length, M.tendon_slack_length, M.pennation_angle_at_optimal, MAX_CONTRACTION_VELOCITY,
+        lMT, vMT, scenario.activation, fiber_damping=scenario.fiber_damping)
+    return State(q=q0, u=u0, fiber=eq.fT, torso=x0)
+
+
+# diffrax is imported where a solve is built, not with this module: a command that runs a stored
+# program (neckjax.core.executables) never needs it, and it is 0.6 s of start-up
+SOLVER_NAMES = ("tsit5", "bosh3", "dopri8", "dopri5", "kvaerno5")
+
+
+def make_solver(name: str):
+    """A new diffrax solver of the name (one of :data:`SOLVER_NAMES`)."""
+    import diffrax
+
+    return {"tsit5": diffrax.Tsit5, "bosh3": diffrax.Bosh3, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
+            "kvaerno5": diffrax.Kvaerno5}[name]()
+
+
+def _diffeqsolve(model: Model, scenario: Scenario, saveat: diffrax.SaveAt, options: Options):
+    import diffrax
+
+    y0 = initial_state(model, options, scenario)
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(vector_field), make_solver(options.solver), t0=scenario.ts[0], t1=scenario.ts[-1],
+        dt0=options.dt0, y0=y0, args=(model, scenario, options), saveat=saveat,
+        stepsize_controller=options.controller(),
+        max_steps=options.max_steps, throw=False,
+        # Reverse mode through diffrax's own adjoint stores every step (checkpoints = max_steps):
+        # recomputing the forward pass from sparse checkpoints rounds differently, flips
+        # accept/reject decisions of this stability-limited solve, and the adjoint then no longer
+        # matches the forward solution (measured: 1-11 % gradient errors).
+        adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=options.max_steps))
+
+
+def solve(model: Model, scenario: Scenario, options: Options):
+    import diffrax
+
+    from . import replay
+
+    solver = make_solver(options.solver)
+    if options.adjoint == "replay" and isinstance(solver, diffrax.AbstractERK):
+        ts, ys, result, stats = replay.replay_solve(
+            (model, scenario), solve=functools.partial(_diffeqsolve, options=options), vector_field=vector_field,
+            initial=functools.partial(_initial, options=options), solver=solver, args_extra=options)
+    else:
+        sol = _diffeqsolve(model, scenario, diffrax.SaveAt(ts=scenario.ts), options)
+        ts, ys, result, stats = sol.ts, sol.ys, sol.result, sol.stats
+    code = jnp.where(result == diffrax.RESULTS.successful, 0,
+                     jnp.where(result == diffrax.RESULTS.max_steps_reached, 1, 2))
+    return Trajectory(ts=ts, q=ys.q, u=ys.u, fiber=ys.fiber, result=code, num_steps=stats["num_steps"],
+                      torso=ys.torso)
+
+
+def _initial(model, scenario, options):
+    return initial_state(model, options, scenario)
+
+
+@eqx.filter_jit
+def simulate(model: Model, scenario: Scenario, options: Options = Options()) -> Trajectory:
+    """Integrate one run. Returns a :class:`Trajectory`; check ``trajectory.ok``."""
+    return solve(model, scenario, options)
+
+
+@eqx.filter_jit
+def simulate_batch(model: Model, scenario: Scenario, options: Options = Options(),
+                   model_batched: bool = False) -> Trajectory:
+    """Integrate a batch in one compiled call.
+
+    Args:
+        model: one model, or (``model_batched=True``) models of equal topology stacked along a
+            leading axis (e.g. ``jax.tree.map(lambda *x: jnp.stack(x), *models)``).
+        scenario: scenarios stacked along a leading axis (same shapes in every run).
+    """
+    in_axes = (eqx.if_array(0) if model_batched else None, eqx.if_array(0))
+    return eqx.filter_vmap(lambda m, s: solve(m, s, options), in_axes=in_axes)(model, scenario)
+
+
+def stack(items):
+    """Stack equal-shaped pytrees (models or scenarios) along a new leading axis."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *items)

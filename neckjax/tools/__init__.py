@@ -1,0 +1,2 @@
+"""Offline generators (ligament placement from the meshes, the synthetic cohort); not imported at run
+time."""
