@@ -28,6 +28,7 @@ nav:
   - Bad inputs and faults: bad-inputs.md
   - Benchmarks: benchmarks.md
   - Python: python.md
+  - Architecture: architecture.md
   - API reference: api.md
   - Changelog: changelog.md
 

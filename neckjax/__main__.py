@@ -31,6 +31,9 @@ def run(argv) -> None:
     flags = sweep_host_devices(argv, os.environ)
     if flags is not None:
         os.environ["XLA_FLAGS"] = flags
+    # equinox reads it once, when imported: runtime checks as NaNs (reported as failed runs) keep
+    # the programs free of host callbacks, so JAX's persistent cache can store them
+    os.environ.setdefault("EQX_ON_ERROR", "nan")
 
     from .cli.commands import main
 

@@ -1,14 +1,11 @@
-"""Figures (matplotlib, Agg): ligament placement is in ligament_placement; study figures here."""
+"""Figures (matplotlib, no pyplot): ligament placement is in ligament_placement; study figures here."""
 
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .metrics import CONTRIBUTORS  # noqa: E402
+from ..core.figures import subplots
+from .metrics import CONTRIBUTORS
 
 COLORS = {"external": "#444444", "gravity": "#999999", "active_muscle": "#c0392b", "passive_muscle": "#e59866",
           "ligament": "#2874a6", "angular_momentum_change": "#27ae60"}
@@ -23,7 +20,7 @@ def _label(fig, synthetic: bool):
 def impulse_shares(impulses, path, synthetic: bool):
     """Figure 1: normalized angular impulses by contributor, acceleration and deceleration phases."""
     conds = list(dict.fromkeys(impulses["condition"]))
-    fig, axes = plt.subplots(2, (len(conds) + 1) // 2, figsize=(4.2 * ((len(conds) + 1) // 2), 7.5), sharey=True)
+    fig, axes = subplots(2, (len(conds) + 1) // 2, figsize=(4.2 * ((len(conds) + 1) // 2), 7.5), sharey=True)
     for ax, cond in zip(axes.flat, conds):
         d = impulses[(impulses["condition"] == cond) & impulses["contributor"].isin(CONTRIBUTORS)]
         for k, phase in enumerate(("acceleration", "deceleration")):
@@ -41,13 +38,12 @@ def impulse_shares(impulses, path, synthetic: bool):
     _label(fig, synthetic)
     fig.tight_layout(rect=(0, 0.02, 1, 0.97))
     fig.savefig(path, dpi=130)
-    plt.close(fig)
 
 
 def moment_histories(per_run, runs, t, topology, path, subject, conditions, synthetic: bool, by="type"):
     """Figure 2/3: moment time histories of one subject, by contributor type or by group."""
     picks = [(k, r) for k, r in enumerate(runs) if r.subject == subject and r.condition in conditions]
-    fig, axes = plt.subplots(1, len(picks), figsize=(6 * len(picks), 4.2), squeeze=False)
+    fig, axes = subplots(1, len(picks), figsize=(6 * len(picks), 4.2), squeeze=False)
     for ax, (k, run) in zip(axes[0], picks):
         m = per_run[k]["moments"]
         tt = (t - 0.08) * 1e3
@@ -76,4 +72,3 @@ def moment_histories(per_run, runs, t, topology, path, subject, conditions, synt
     _label(fig, synthetic)
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=130)
-    plt.close(fig)

@@ -30,12 +30,8 @@ def _enable_compilation_cache():
     # of them at ~20 ms of compilation each; a cached command reads them back instead)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     # JAX does not store executables with host callbacks, and equinox's default runtime checks
-    # (diffrax's checks of ts and dt0) are host callbacks. With EQX_ON_ERROR=nan they become NaNs,
-    # which the commands report as failed runs; the inputs they check are validated before that.
-    # The variable is read when equinox is imported (``neckjax`` imports it), hence both lines.
-    if os.environ.setdefault("EQX_ON_ERROR", "nan") == "nan":
-        import equinox._errors
-
-        if getattr(equinox._errors, "EQX_ON_ERROR", None) == "raise":
-            equinox._errors.EQX_ON_ERROR = "nan"
-
+    # (diffrax's checks of ts and dt0) are host callbacks. The entry points (``neckjax.__main__``)
+    # therefore set EQX_ON_ERROR=nan before equinox is imported: the checks become NaNs, which the
+    # commands report as failed runs (the inputs they check are validated before that). Where
+    # equinox was imported first (a command called from Python), programs with such checks are
+    # compiled as usual and not stored.

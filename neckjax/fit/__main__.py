@@ -5,13 +5,11 @@ from __future__ import annotations
 import sys
 
 
-def main(argv=None) -> int:
-    from ..cli.commands import main as cli_main
+def main(argv=None) -> None:
+    from neckjax.__main__ import run
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    return cli_main(["fit", *argv])
+    run(["fit", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
-
+    main()

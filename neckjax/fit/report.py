@@ -57,14 +57,11 @@ def provenance(problem: Problem, settings: FitSettings, argv, params=None) -> di
 
 
 def _plot_history(history, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..core.figures import subplots
     import pandas as pd
 
     h = pd.DataFrame(history)
-    fig, ax = plt.subplots(figsize=(6, 3.6))
+    fig, ax = subplots(figsize=(6, 3.6))
     for s, d in h.groupby("start"):
         ax.semilogy(d["step"] + 1, d["loss"].clip(lower=1e-300), marker=".", label=f"start {s + 1}")
     ax.set_xlabel("step")
@@ -73,15 +70,11 @@ def _plot_history(history, path):
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _plot_fit(problem: Problem, fitted: dict, path, note: str):
     """Data against the model before (factors 1) and after the fit."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..core.figures import subplots
     import numpy as np
 
     from ..model.build import scale_model
@@ -91,7 +84,7 @@ def _plot_fit(problem: Problem, fitted: dict, path, note: str):
     tg, smooth = problem.target, problem.options.smooth_ligaments
     if problem.kind == "material":
         groups = list(dict.fromkeys(e.split("_")[0] for e in tg.elements))
-        fig, axes = plt.subplots(1, len(groups), figsize=(3.6 * len(groups), 3.4), squeeze=False)
+        fig, axes = subplots(1, len(groups), figsize=(3.6 * len(groups), 3.4), squeeze=False)
         F0, F1 = (np.asarray(T.material_forces(m, tg, smooth)) for m in (problem.base, after))
         for ax, g in zip(axes[0], groups):
             for k, e in enumerate(tg.elements):
@@ -110,7 +103,7 @@ def _plot_fit(problem: Problem, fitted: dict, path, note: str):
         axes[0, 0].plot([], [], color="#2874a6", label="fitted")
         axes[0, 0].legend(fontsize=7)
     elif problem.kind == "rate":
-        fig, ax = plt.subplots(figsize=(5.5, 3.8))
+        fig, ax = subplots(figsize=(5.5, 3.8))
         v = np.geomspace(1.0, 1000.0, 200) * 1e-3
         for m, lab, c in ((problem.base, "tables (factors 1)", "#e59866"), (after, "fitted", "#2874a6")):
             sel = tg.elements.sum(0) > 0
@@ -124,7 +117,7 @@ def _plot_fit(problem: Problem, fitted: dict, path, note: str):
         ax.set_ylabel("force factor")
         ax.legend(fontsize=7)
     elif problem.kind == "fsu":
-        fig, ax = plt.subplots(figsize=(5.5, 3.8))
+        fig, ax = subplots(figsize=(5.5, 3.8))
         M0, M1 = (np.asarray(T.fsu_moments(m, tg, smooth)) for m in (problem.base, after))
         x = np.arange(len(tg.moment))
         ax.bar(x - 0.27, tg.moment, 0.27, color="0.6", label="data")
@@ -139,16 +132,15 @@ def _plot_fit(problem: Problem, fitted: dict, path, note: str):
         fig.text(0.5, 0.005, note[:140], ha="center", va="bottom", fontsize=7, color="#b03a2e")
     fig.tight_layout(rect=(0, 0.03 if note else 0, 1, 1))
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _plot_kinematics(problem, after):
-    import matplotlib.pyplot as plt
+    from ..core.figures import subplots
     import numpy as np
 
     tg = problem.target
     sims = problem.extra.get("simulate_runs")
-    fig, axes = plt.subplots(1, min(len(tg.names), 4), figsize=(4 * min(len(tg.names), 4), 3.4), squeeze=False)
+    fig, axes = subplots(1, min(len(tg.names), 4), figsize=(4 * min(len(tg.names), 4), 3.4), squeeze=False)
     order = np.argsort(-np.abs(tg.values).max(axis=(0, 1)))[:4]
     trajs = [sims(m) for m in (problem.base, after)] if sims else []
     for ax, c in zip(axes[0], order):

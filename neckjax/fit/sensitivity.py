@@ -206,16 +206,13 @@ def tables(st: Setup, y, jac):
 
 def tornado(grp, output, path, synthetic: bool, top: int = 12):
     """Tornado plot: the largest group derivatives of one output, one bar per condition."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..core.figures import subplots
 
     d = grp[grp["output"] == output]
     mean = d.groupby("group_key")["d_output_d_ln_parameter"].apply(lambda x: x.abs().mean())
     keys = list(mean.sort_values(ascending=False).index[:top])[::-1]
     conds = list(dict.fromkeys(d["condition"]))
-    fig, ax = plt.subplots(figsize=(7.5, 0.35 * len(keys) * max(1, len(conds) / 3) + 1.6))
+    fig, ax = subplots(figsize=(7.5, 0.35 * len(keys) * max(1, len(conds) / 3) + 1.6))
     h = 0.8 / len(conds)
     for c, cond in enumerate(conds):
         v = d[d["condition"] == cond].groupby("group_key")["d_output_d_ln_parameter"].mean().reindex(keys)
@@ -230,7 +227,6 @@ def tornado(grp, output, path, synthetic: bool, top: int = 12):
                  va="bottom", fontsize=7, color="#b03a2e")
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _figures() -> list[tuple[str, str]]:

@@ -168,12 +168,9 @@ def figure(results) -> bytes:
     """Every head channel of every volunteer: data (solid) and model (dashed). PNG bytes."""
     import io
 
-    import matplotlib
+    from ..core.figures import subplots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 2, figsize=(11, 10), sharex=True)
+    fig, axes = subplots(3, 2, figsize=(11, 10), sharex=True)
     for i, (stem, data, model) in enumerate(results):
         color = f"C{i}"
         for ax, ch in zip(axes.T.ravel(), HEAD_CHANNELS):
@@ -189,7 +186,6 @@ def figure(results) -> bytes:
     fig.tight_layout(rect=(0, 0.06, 1, 0.97))
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
     return buf.getvalue()
 
 

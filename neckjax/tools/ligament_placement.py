@@ -72,10 +72,7 @@ def plot_ligaments(model, geometry_dir: str | Path, path: str | Path) -> None:
     and a coronal (z-y) view side by side, elements coloured by group; written to ``path``."""
     import jax
     import jax.numpy as jnp
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..core.figures import subplots
     from matplotlib.collections import PolyCollection
 
     from ..kinematics import chain as kinematics
@@ -87,7 +84,7 @@ def plot_ligaments(model, geometry_dir: str | Path, path: str | Path) -> None:
         x1 = np.asarray(kinematics.body_points(model, q, tuple(b for b, _ in t.ligament_bodies), model.ligaments.p1))
         x2 = np.asarray(kinematics.body_points(model, q, tuple(b for _, b in t.ligament_bodies), model.ligaments.p2))
     lo, hi = np.minimum(x1, x2).min(0) - 12 * MM, np.maximum(x1, x2).max(0) + 12 * MM
-    fig, axes = plt.subplots(1, 2, figsize=(13, 9), gridspec_kw={"width_ratios": [hi[0] - lo[0], hi[2] - lo[2]]})
+    fig, axes = subplots(1, 2, figsize=(13, 9), gridspec_kw={"width_ratios": [hi[0] - lo[0], hi[2] - lo[2]]})
     for i, b in enumerate(t.body_names):
         if b not in GEOMETRY_FILES:
             continue
@@ -120,7 +117,6 @@ def plot_ligaments(model, geometry_dir: str | Path, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
-    plt.close(fig)
 
 
 def disagreement_percent(ligaments: pd.DataFrame, column: str = "neutral_length_mm") -> np.ndarray:

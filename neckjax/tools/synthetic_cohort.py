@@ -258,12 +258,9 @@ def _csv(notice: str, df: pd.DataFrame, formats: dict[str, str]) -> str:
 
 
 def _figure(seed: int, subjects: pd.DataFrame, t: np.ndarray, forces: dict) -> bytes:
-    import matplotlib
+    from ..core.figures import subplots
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
+    fig, axes = subplots(2, 2, figsize=(11, 7.5), sharex=True)
     for ax, cond in zip(axes.ravel(), CONDITIONS):
         for i, (sid, sex) in enumerate(zip(subjects["subject"], subjects["sex"])):
             ax.plot(t * 1e3, forces[cond][i], lw=1.0, color=("tab:red" if sex == "F" else "tab:blue"),
@@ -283,7 +280,6 @@ def _figure(seed: int, subjects: pd.DataFrame, t: np.ndarray, forces: dict) -> b
     fig.tight_layout()
     buf = _io.BytesIO()
     fig.savefig(buf, format="png", dpi=100, metadata={"Software": None, "Description": NOTICE.format(seed=seed)})
-    plt.close(fig)
     return buf.getvalue()
 
 
