@@ -48,3 +48,16 @@ def write_bytes_atomic(data: bytes, path: str | Path) -> None:
 def write_text_atomic(text: str, path: str | Path) -> None:
     write_bytes_atomic(text.encode(), path)
 
+
+
+def read_json(path: str | Path, missing: str = "no such file"):
+    """The JSON content of file ``path``; FileNotFoundError (``missing``) or ValueError naming the file."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {missing}")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None

@@ -39,15 +39,10 @@ LOAD_KEYS = {"body", "point", "frame", "t", "force"}
 
 def read_scenarios(path: str | Path) -> tuple[list[dict], bool]:
     """Read SCENARIO.json: one scenario object or a list of them. Returns ``(scenarios, is_list)``."""
-    import json
+    from ..core.files import read_json
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    data = read_json(path)
     items = data if isinstance(data, list) else [data]
     if not items or not all(isinstance(x, dict) for x in items):
         raise ValueError(f"{path}: a scenario is a JSON object (or a non-empty list of objects)")

@@ -191,15 +191,10 @@ def figure(results) -> bytes:
 
 def read_calibration(path) -> dict:
     """``--calibration DIR``: ``DIR/scenario.json``, the scenario fields every run takes."""
-    import json
+    from ..core.files import read_json
 
     f = Path(path) / "scenario.json"
-    if not f.is_file():
-        raise FileNotFoundError(f"{path}: no scenario.json (the calibrated model's scenario fields)")
-    try:
-        data = json.loads(f.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{f}: not valid JSON ({e})") from None
+    data = read_json(f, "no such file (the calibrated model's scenario fields)")
     if not isinstance(data, dict) or set(data) - CALIBRATION_KEYS:
         bad = sorted(set(data) - CALIBRATION_KEYS) if isinstance(data, dict) else data
         raise ValueError(f"{f}: unknown field(s) {bad}; fields: {sorted(CALIBRATION_KEYS)}")

@@ -6,7 +6,6 @@ import hashlib
 import itertools
 import json
 import math
-from pathlib import Path
 
 SPEC_KEYS = {"scale", "cohort", "subjects", "conditions", "scenarios", "t_end", "output_dt", "muscles",
              "strength_reference", "solver", "chunk", "lanes", "precision", "impulses", "planar"}
@@ -14,13 +13,9 @@ SPEC_KEYS = {"scale", "cohort", "subjects", "conditions", "scenarios", "t_end", 
 
 def read_spec(path) -> dict:
     """Read and check a sweep spec (JSON object); ValueError naming the file on bad input."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        spec = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    from ..core.files import read_json
+
+    spec = read_json(path)
     check_spec(spec, str(path))
     return spec
 
