@@ -419,6 +419,25 @@ def test_run_leaving_coordinate_ranges_is_flagged(tmp_path, monkeypatch, capsys,
     assert "aux7jnt_r3" in runs["warning"][0] and runs["warning"][1] == ""
 
 
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_plane_angles_do_not_jump_to_pi(axis):
+    """A rotation about one ground axis, past 90 degrees: that axis's angle is the rotation angle and
+    the other two stay 0 (an angle read from one row of R, as before, jumped to pi: a sweep's
+    peak_angle_x_rad of a sagittal rotation past 90 degrees was exactly pi)."""
+    from neckjax.analysis.metrics import plane_angles
+
+    for a in (0.3, 1.8, 3.0, -2.5):
+        c, s = np.cos(a), np.sin(a)
+        i, j = [k for k in range(3) if k != axis]
+        R = np.eye(3)
+        R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+        if axis == 1:
+            R = R.T  # the y rotation: z to x
+        want = np.zeros(3)
+        want[axis] = a
+        np.testing.assert_allclose(np.asarray(plane_angles(R)), want, rtol=0, atol=1e-15)
+
+
 def test_messages_show_plain_numbers(tmp_path):
     from neckjax.params.cohort_io import read_cohort
 

@@ -100,6 +100,20 @@ def rigid_chain_moment_arms(topology, kin, P):
     return ma_m, ma_l, lever_com
 
 
+def plane_angles(R):
+    """The skull's angles about ground x, y and z (rad): for each axis, the angle of the rotation
+    projected onto the plane normal to it, ``atan2(R[k,j] - R[j,k], R[j,j] + R[k,k])``.
+
+    For a rotation about one axis this is the rotation angle about that axis, and the other two
+    angles stay exactly zero at any size (a sagittal rotation past 90 degrees leaves the coronal
+    angle at 0, where an angle read from one row of R would jump to pi); :func:`numpy.unwrap`
+    makes each angle continuous past pi.
+    """
+    return jnp.stack([jnp.arctan2(R[2, 1] - R[1, 2], R[1, 1] + R[2, 2]),
+                      jnp.arctan2(R[0, 2] - R[2, 0], R[2, 2] + R[0, 0]),
+                      jnp.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])])
+
+
 def sample(model, scenario, options, t, q, u, fiber):
     """Everything the analysis needs at one output sample (both planes; selected later)."""
     from ..simulate import ode as S
@@ -118,7 +132,7 @@ def sample(model, scenario, options, t, q, u, fiber):
 
     (w, vc), (wd, ac) = jax.jvp(head, (q, u), (u, qdd))
     R = kin.R[sk]
-    theta = jnp.stack([jnp.arctan2(R[2, 1], R[1, 1]), jnp.arctan2(R[0, 2], R[2, 2]), jnp.arctan2(R[1, 0], R[0, 0])])
+    theta = plane_angles(R)
     # angular momentum of the skull about the T1-C7 joint centre (fixed in ground)
     J = model.joints
     j = model.topology.joint_names.index(REFERENCE_JOINT)
