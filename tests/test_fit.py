@@ -140,6 +140,33 @@ def test_fsu_moment_is_tension_times_length_derivative(model, tmp_path):
     assert tg.elements[1][[n.startswith("LN_") for n in model.topology.ligament_names]].sum() == 0
 
 
+def _row(step, loss, evaluations=1, grad_norm=1.0):
+    return dict(start=0, step=step, loss=loss, grad_norm=grad_norm, evaluations=evaluations)
+
+
+def test_stop_reason():
+    """A start stops at the step limit, gtol, ftol, a non-finite loss, or after stall_steps steps
+    in a row without progress (relative decrease below stall_rtol, or an exhausted line search);
+    a step with progress in between resets the count."""
+    from neckjax.fit.optimizer import LINESEARCH_STEPS, stop_reason
+
+    st = FitSettings(steps=10)
+    assert stop_reason(st, [_row(0, 1.0), _row(1, 0.5)]) == ""
+    assert stop_reason(st, [_row(0, 1.0), _row(1, 1e-13)]).startswith("loss below ftol")
+    assert stop_reason(st, [_row(0, 1.0), _row(1, 0.5, grad_norm=1e-10)]).startswith("gradient norm below")
+    assert stop_reason(st, [_row(0, float("nan"))]) == "non-finite loss"
+    assert stop_reason(st, [_row(k, 2.0 ** -k) for k in range(10)]) == "step limit 10"
+    flat = [_row(0, 1.0), _row(1, 1e-3), _row(2, 1e-3 * (1 - 1e-8)), _row(3, 1e-3 * (1 - 2e-8))]
+    assert stop_reason(st, flat[:3]) == ""  # one flat step is not yet a stall
+    assert stop_reason(st, flat).startswith("stalled")
+    assert stop_reason(st, flat[:3] + [_row(3, 1e-4)]) == ""  # progress resets it
+    # a line search that used every trial counts as no progress, even with a small decrease
+    ls = [_row(0, 1.0), _row(1, 0.5, LINESEARCH_STEPS), _row(2, 0.49, LINESEARCH_STEPS)]
+    assert stop_reason(st, ls).startswith("stalled")
+    assert stop_reason(FitSettings(steps=10, optimizer="adam"), ls) == ""
+    assert stop_reason(FitSettings(steps=10, stall_steps=3), flat) == ""
+
+
 def test_fit_resume_equals_uninterrupted(tmp_path):
     """Interrupt after 3 steps, resume from the checkpoint: same history and result, bit for bit."""
     tgt = ROOT / "fits" / "data" / "rate_c6c7_shear.csv"
@@ -273,3 +300,8 @@ def test_kinematics_recovery_from_the_command_line(recovery_files, capsys):
     assert abs(fitted["m_rate"] / 0.5 - 1) < 0.02, fitted
     assert abs(fitted["E_lin:AF"] / 1.3 - 1) < 0.02, fitted
     assert fitted["loss"] < 1e-8
+    # it stopped by itself at the noise floor, not at the step limit, and says why
+    h = pd.read_csv(out / "history.csv", keep_default_na=False)
+    assert len(h) < 15 and h["stop"].iloc[-1].startswith(("stalled", "gradient", "loss below")), h["stop"].iloc[-1]
+    assert (h["stop"].iloc[:-1] == "").all()
+    assert "stopped because" in (out / "report.md").read_text()

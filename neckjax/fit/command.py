@@ -76,6 +76,10 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--bounds", type=float, nargs=2, default=(FitSettings.lower, FitSettings.upper),
                    metavar=("LOWER", "UPPER"), help="bounds of every factor (default %(default)s)")
     s.add_argument("--learning-rate", type=float, default=FitSettings.learning_rate, help="adam only")
+    s.add_argument("--stall-rtol", type=float, default=FitSettings.stall_rtol,
+                   help="a start stops when its loss falls by less than this (relative) in --stall-steps "
+                        "steps in a row (default %(default)s)")
+    s.add_argument("--stall-steps", type=int, default=FitSettings.stall_steps, help="(default %(default)s)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--include-excluded", action="store_true",
                    help="material: also the curves marked (x), which Mattucci & Cronin excluded")
@@ -162,7 +166,7 @@ def run(args) -> int:
         kind = args.target_kind or _guess_kind(args.target)
         settings = FitSettings(optimizer=args.optimizer, steps=args.steps, starts=args.starts,
                                lower=args.bounds[0], upper=args.bounds[1], learning_rate=args.learning_rate,
-                               seed=args.seed)
+                               stall_rtol=args.stall_rtol, stall_steps=args.stall_steps, seed=args.seed)
         keys = args.keys.split(",")
         problem = build_problem(kind, args.target, keys, args.scenario, args.params, args.include_excluded, log,
                                 args.ratio_column)

@@ -16,11 +16,15 @@ class FitInterrupted(Exception):
     """Raised by a callback to stop a fit; the checkpoint holds everything done so far."""
 
 
+LINESEARCH_STEPS = 20  # the most trials of one L-BFGS line search
+
+
 def _optimizer(settings: FitSettings):
     import optax
 
     if settings.optimizer == "lbfgs":
-        return optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=20, initial_guess_strategy="one"))
+        return optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=LINESEARCH_STEPS,
+                                                                     initial_guess_strategy="one"))
     return optax.adam(settings.learning_rate)
 
 
@@ -111,6 +115,38 @@ def _load_checkpoint(ckdir: Path, state_template):
     return dict(prog, state=state, z=z, best_z=best_z), hist
 
 
+def stop_reason(settings: FitSettings, history: list[dict]) -> str:
+    """Why the current start stops after its last step in ``history`` ("" = it goes on).
+
+    Besides the step limit, ``gtol`` and ``ftol``: the loss has stopped falling. Its relative
+    decrease was below ``stall_rtol`` (or the line search used all its trials) in each of the last
+    ``stall_steps`` steps: the fit is at the noise floor of its loss, where further steps only
+    repeat line searches without progress.
+    """
+    import numpy as np
+
+    row = history[-1]
+    if not np.isfinite(row["loss"]):
+        return "non-finite loss"
+    if row["loss"] < settings.ftol:
+        return f"loss below ftol {settings.ftol:g}"
+    if row["grad_norm"] < settings.gtol:
+        return f"gradient norm below gtol {settings.gtol:g}"
+    rows = [r for r in history if r["start"] == row["start"]]
+    n = settings.stall_steps
+    if len(rows) > n:
+        losses = np.array([r["loss"] for r in rows[-n - 1:]])
+        best_before = np.minimum.accumulate(losses)[:-1]
+        stalled = (best_before - losses[1:]) <= settings.stall_rtol * np.abs(best_before)
+        exhausted = [settings.optimizer == "lbfgs" and r["evaluations"] >= LINESEARCH_STEPS for r in rows[-n:]]
+        if all(s or e for s, e in zip(stalled, exhausted)):
+            return (f"stalled: loss fell by less than {settings.stall_rtol:g} (relative) or the line search "
+                    f"found no decrease in {n} steps in a row")
+    if row["step"] + 1 >= settings.steps:
+        return f"step limit {settings.steps}"
+    return ""
+
+
 def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None, resume: bool = False,
              log=print, callback=None):
     """Run the fit (all starts), checkpointing after every step. Returns (best factors, loss, history).
@@ -149,9 +185,8 @@ def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None,
         if np.isfinite(value) and value < ck["best_loss"]:
             ck.update(best_loss=value, best_z=np.asarray(z), best_start=s)
         ck["step"] += 1
-        finished = (ck["step"] >= settings.steps or gnorm < settings.gtol or value < settings.ftol
-                    or not np.isfinite(value))
-        if finished:
+        row["stop"] = stop_reason(settings, history)
+        if row["stop"]:
             if s + 1 < len(starts):
                 z1 = jnp.asarray(starts[s + 1], dtype)
                 ck.update(start=s + 1, step=0, z=z1, state=init(z1))
@@ -165,6 +200,8 @@ def optimize(problem: Problem, settings: FitSettings, ckdir: Path | None = None,
         log(f"start {s + 1}/{len(starts)} step {row['step'] + 1:>3}/{settings.steps}  loss {value:.4e}  "
             f"|grad| {gnorm:.2e}  {1.0 / max(dt, 1e-9):.2f} steps/s  "
             + " ".join(f"{k}={v:.5g}" for k, v in zip(problem.keys, fac)))
+        if row["stop"]:
+            log(f"start {s + 1} stopped: {row['stop']}")
         if callback is not None:
             callback(s, row["step"], value)
     # the best point's loss, evaluated once more (the last step's update is never wasted this way)

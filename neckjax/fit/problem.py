@@ -19,6 +19,10 @@ class FitSettings:
     learning_rate: float = 0.05  # adam only
     gtol: float = 1e-9  # stop a start when |dL/dz| falls below this ...
     ftol: float = 1e-12  # ... or the loss itself below this
+    # ... or when the loss has stopped falling: its relative decrease below stall_rtol, or the line
+    # search used all its trials without a decrease, in stall_steps steps in a row (the noise floor)
+    stall_rtol: float = 1e-6
+    stall_steps: int = 2
     seed: int = 0
 
     def __post_init__(self):
@@ -30,7 +34,9 @@ class FitSettings:
             raise ValueError("steps and starts must be at least 1")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning rate must be a positive number, got {self.learning_rate:g}")
-        for name in ("gtol", "ftol"):
+        if self.stall_steps < 1:
+            raise ValueError(f"stall_steps must be at least 1, got {self.stall_steps}")
+        for name in ("gtol", "ftol", "stall_rtol"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a non-negative number, got {v:g}")

@@ -190,6 +190,11 @@ def write_results(out: Path, problem: Problem, settings: FitSettings, fitted, lo
     lines += ["", "![loss history](loss.png)", "", "![data and model](fit.png)", ""]
     if best is not None:
         lines += [f"Best step: start {int(best['start']) + 1}, step {int(best['step']) + 1}.", ""]
+    if "stop" in h:
+        lines += ["| start | steps | stopped because |", "|---|---|---|"]
+        lines += [f"| {int(r['start']) + 1} | {int(r['step']) + 1} | {r['stop']} |"
+                  for _, r in h.iterrows() if isinstance(r["stop"], str) and r["stop"]]
+        lines += [""]
     write_text_atomic("\n".join(lines), out / "report.md")
     # fitted.json last: its presence means the fit finished and every other file is whole
     write_text_atomic(json.dumps({**fitted, "loss": loss}, indent=1), out / "fitted.json")
