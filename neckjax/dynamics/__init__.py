@@ -3,6 +3,7 @@
 from .rigid_body import (  # noqa: F401
     aba,
     bias_forces,
+    coupled_accelerations,
     jacobian_dynamics,
     kinetic_energy,
     links,

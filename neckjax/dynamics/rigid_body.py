@@ -264,3 +264,17 @@ def solve_spd(M, b):
     for r in reversed(rows[:-1]):  # x_j = r_j[-1] - sum_k r_j[k] x_k
         x.insert(0, r[-1] - r[1:-1] @ jnp.stack(x))
     return jnp.stack(x)
+
+
+def coupled_accelerations(model: Model, P, q, qd, tau_full, free):
+    """q̈ of the independent coordinates of a tree whose coordinates are ``P q`` (the coupled 6-DOF
+    map, :mod:`neckjax.model.coupled`): ``(P^T M P) q̈ = P^T (tau - C)``, locked ones held at 0.
+    ``tau_full``: the generalized forces of the tree's coordinates."""
+    qf, uf = P @ q, P @ qd
+    zf = jnp.zeros_like(qf)
+    MP = jax.jacfwd(lambda a: rnea(model, qf, zf, P @ a))(jnp.zeros_like(q))  # (n_full, n) = M P
+    C = rnea(model, qf, uf, zf)
+    Mr = P.T @ MP
+    rhs = P.T @ (tau_full - C)
+    Mr = free[:, None] * Mr * free[None, :] + jnp.diag(1.0 - free)
+    return jnp.linalg.solve(Mr, free * rhs)

@@ -19,15 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import diffrax
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ..dynamics import rigid_body as dynamics
-from ..forces import muscle as muscle_law
-from ..kinematics import chain as K
 from ..model.coupled import CoupledModel, load_coupled_model
 from . import ode as S
 
@@ -51,59 +46,14 @@ def build_coupled_scenario(cm: CoupledModel, spec: dict, where: str = "scenario"
     return sc, opt, scale
 
 
-def coupled_accelerations(cm: CoupledModel, q, qd, tau_full, free):
-    """qdd of the independent coordinates: (P^T M P) qdd = P^T (tau - C), locked ones held at 0."""
-    model, P = cm.model, cm.P
-    qf, uf = P @ q, P @ qd
-    zf = jnp.zeros_like(qf)
-    MP = jax.jacfwd(lambda a: dynamics.rnea(model, qf, zf, P @ a))(jnp.zeros_like(q))  # (n_full, n) = M P
-    C = dynamics.rnea(model, qf, uf, zf)
-    Mr = P.T @ MP
-    rhs = P.T @ (tau_full - C)
-    Mr = free[:, None] * Mr * free[None, :] + jnp.diag(1.0 - free)
-    return jnp.linalg.solve(Mr, free * rhs)
-
-
-def coupled_vector_field(t, y: S.State, args):
-    """kinematics (24-DOF tree at q_full = P q) -> forces -> reduced dynamics."""
-    cm, scenario, options = args
-    qf, uf = cm.P @ y.q, cm.P @ y.u
-    kin = S.element_kinematics(cm.model, scenario, options, qf, uf)
-    forces = S.element_forces(cm.model, options, scenario, t, kin, y.fiber)
-    tau = jnp.einsum("bsk,bs->k", kin.J, S.body_wrenches(cm.model, options, kin, forces))
-    qdd = coupled_accelerations(cm, y.q, y.u, tau, scenario.free)
-    return S.State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate)
-
-
-def _initial_state(cm: CoupledModel, options, scenario) -> S.State:
-    q0, u0 = scenario.q0, scenario.u0 * scenario.free
-    if options.muscles != "compliant":
-        return S.State(q=q0, u=u0, fiber=jnp.zeros((0,), dtype=q0.dtype))
-    M = cm.model.muscles
-    lMT, vMT = K.muscle_lengths_and_speeds(cm.model, cm.P @ q0, cm.P @ u0)
-    eq = muscle_law.compliant_tendon_equilibrium(
-        M.optimal_fiber_length, M.tendon_slack_length, M.pennation_angle_at_optimal, S.MAX_CONTRACTION_VELOCITY,
-        lMT, vMT, scenario.activation, fiber_damping=scenario.fiber_damping)
-    return S.State(q=q0, u=u0, fiber=eq.fT)
-
-
 @eqx.filter_jit
 def simulate_coupled(cm: CoupledModel, scenario: S.Scenario, options: S.Options = S.Options()) -> S.Trajectory:
     """Integrate one run of the coupled variant; ``q``, ``u`` are the independent coordinates
-    (``cm.independent``); the full ones are ``q @ cm.P.T``."""
+    (``cm.independent``); the full ones are ``q @ cm.P.T``. The vector field and the solve are the
+    20-DOF model's (:func:`neckjax.simulate.ode.stages` takes the coupled map)."""
     if options.free_torso or scenario.torso is not None:
         raise ValueError("the mortensen6 variant has a fixed torso")
-    y0 = _initial_state(cm, options, scenario)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(coupled_vector_field), S.make_solver(options.solver), t0=scenario.ts[0], t1=scenario.ts[-1],
-        dt0=options.dt0, y0=y0, args=(cm, scenario, options), saveat=diffrax.SaveAt(ts=scenario.ts),
-        stepsize_controller=options.controller(),
-        max_steps=options.max_steps, throw=False,
-        adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=options.max_steps))
-    code = jnp.where(sol.result == diffrax.RESULTS.successful, 0,
-                     jnp.where(sol.result == diffrax.RESULTS.max_steps_reached, 1, 2))
-    return S.Trajectory(ts=sol.ts, q=sol.ys.q, u=sol.ys.u, fiber=sol.ys.fiber, result=code,
-                        num_steps=sol.stats["num_steps"])
+    return S.solve(cm, scenario, options)
 
 
 def run_coupled_scenarios(params_dir, specs, where, log=print):

@@ -33,6 +33,7 @@ from ..forces import muscle as muscle_law
 from ..forces.ligament import ligament_force
 from ..kinematics import chain as K
 from ..model.build import Model
+from ..model.coupled import CoupledModel
 
 if TYPE_CHECKING:
     import diffrax
@@ -330,44 +331,62 @@ def generalized_forces(model: Model, options: Options, scenario: Scenario, t, q,
     return jnp.einsum("bsk,bs->k", kin.J, body_wrenches(model, options, kin, forces))
 
 
+def tree_of(model):
+    """The kinematic tree a model moves and the map of its coordinates: ``(tree, P)``, with
+    ``P`` None for the 20-DOF model (its coordinates are the tree's) and the constant (24, 6)
+    coupler matrix for the coupled variant (:class:`~neckjax.model.coupled.CoupledModel`: the
+    tree's coordinates are ``P q``)."""
+    return (model.model, model.P) if isinstance(model, CoupledModel) else (model, None)
+
+
+def stages(t, y: State, model, scenario: Scenario, options: Options):
+    """One evaluation of kinematics -> forces -> dynamics, for every variant: a fixed, prescribed
+    or free torso, the 20-DOF model and the coupled 6-DOF map. Returns ``(dy, kin, forces, W)``:
+    the state's rate and the stages it came from (for outputs that need them:
+    :mod:`neckjax.analysis.head`).
+
+    Dynamics: Jacobian dynamics for a fixed torso; the ABA with the torso's acceleration for a
+    prescribed one; the floating-base ABA with the torso's own equation for a free one (the
+    kinematics are then in the torso's frame); the reduced equations ``(P^T M P) q̈ = P^T (tau - C)``
+    for the coupled variant.
+    """
+    tree, P = tree_of(model)
+    q, u = (y.q, y.u) if P is None else (P @ y.q, P @ y.u)
+    R0 = torso_lib.quaternion_rotation(y.torso[3:7]) if options.free_torso else None
+    kin = element_kinematics(tree, scenario, options, q, u)
+    forces = element_forces(tree, options, scenario, t, kin, y.fiber, base_R=R0)
+    W = body_wrenches(tree, options, kin, forces)
+    tau = jnp.einsum("bsk,bs->k", kin.J, W)
+    torso_rate = None
+    if P is not None:
+        if options.free_torso or scenario.torso is not None:
+            raise ValueError("the mortensen6 variant has a fixed torso")
+        qdd = dynamics.coupled_accelerations(tree, P, y.q, y.u, tau, scenario.free)
+    elif options.free_torso:
+        qdd, base_a = dynamics.aba(tree, q, u, tau, free=scenario.free, base_v=y.torso[7:],
+                                   base_f=torso_lib.base_wrench(kin.o, W))
+        torso_rate = torso_lib.free_derivative(y.torso, base_a)
+    elif scenario.torso is None:
+        qdd = dynamics.jacobian_dynamics(tree, kin.R, kin.o, kin.J, kin.axis, kin.center, u, tau, free=scenario.free)
+    else:
+        _, base_v, base_a = base_motion(scenario.torso, t)
+        qdd = dynamics.aba(tree, q, u, tau, free=scenario.free, base_v=base_v, base_a=base_a)
+    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate, torso=torso_rate), kin, forces, W
+
+
 def vector_field(t, y: State, args):
-    """kinematics -> forces -> dynamics."""
+    """diffrax's vector field of every variant: ``args = (model, scenario, options)`` (:func:`stages`)."""
     model, scenario, options = args
-    if options.free_torso:
-        return _free_torso_vector_field(t, y, model, scenario, options)
-    qdd, _, forces, _ = accelerations(t, y, model, scenario, options)
-    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate)
+    return stages(t, y, model, scenario, options)[0]
 
 
 def accelerations(t, y: State, model, scenario, options):
-    """q̈ of a fixed or prescribed torso, with the element kinematics, forces and body wrenches
-    it came from (the vector field's stages, for outputs that need them: ``neckjax.analysis.head``)."""
-    kin = element_kinematics(model, scenario, options, y.q, y.u)
-    forces = element_forces(model, options, scenario, t, kin, y.fiber)
-    W = body_wrenches(model, options, kin, forces)
-    tau = jnp.einsum("bsk,bs->k", kin.J, W)
-    if scenario.torso is None:
-        qdd = dynamics.jacobian_dynamics(model, kin.R, kin.o, kin.J, kin.axis, kin.center, y.u, tau, free=scenario.free)
-    else:
-        _, base_v, base_a = base_motion(scenario.torso, t)
-        qdd = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=base_v, base_a=base_a)
-    return qdd, kin, forces, W
+    """q̈ with the element kinematics, forces and body wrenches it came from (:func:`stages`)."""
+    dy, kin, forces, W = stages(t, y, model, scenario, options)
+    return dy.u, kin, forces, W
 
 
-def _free_torso_vector_field(t, y: State, model, scenario, options):
-    """The same stages with a free torso: in its frame, its own equation in the floating-base ABA."""
-    R0 = torso_lib.quaternion_rotation(y.torso[3:7])
-    kin = element_kinematics(model, scenario, options, y.q, y.u)
-    forces = element_forces(model, options, scenario, t, kin, y.fiber, base_R=R0)
-    W = body_wrenches(model, options, kin, forces)
-    tau = jnp.einsum("bsk,bs->k", kin.J, W)
-    qdd, base_a = dynamics.aba(model, y.q, y.u, tau, free=scenario.free, base_v=y.torso[7:],
-                               base_f=torso_lib.base_wrench(kin.o, W))
-    return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate,
-                 torso=torso_lib.free_derivative(y.torso, base_a))
-
-
-def initial_state(model: Model, options: Options, scenario: Scenario) -> State:
+def initial_state(model, options: Options, scenario: Scenario) -> State:
     """Initial state: q0, u0, and compliant tendons in equilibrium (as OpenSim's equilibrateMuscles)."""
     q0, u0 = scenario.q0, scenario.u0 * scenario.free
     if options.free_torso and scenario.torso_state0 is None:
@@ -375,8 +394,9 @@ def initial_state(model: Model, options: Options, scenario: Scenario) -> State:
     x0 = scenario.torso_state0 if options.free_torso else None
     if options.muscles != "compliant":
         return State(q=q0, u=u0, fiber=jnp.zeros((0,), dtype=q0.dtype), torso=x0)
-    M = model.muscles
-    lMT, vMT = K.muscle_lengths_and_speeds(model, q0, u0)
+    tree, P = tree_of(model)
+    M = tree.muscles
+    lMT, vMT = K.muscle_lengths_and_speeds(tree, *((q0, u0) if P is None else (P @ q0, P @ u0)))
     eq = muscle_law.compliant_tendon_equilibrium(
         M.optimal_fiber_length, M.tendon_slack_length, M.pennation_angle_at_optimal, MAX_CONTRACTION_VELOCITY,
         lMT, vMT, scenario.activation, fiber_damping=scenario.fiber_damping)
