@@ -1,12 +1,10 @@
-"""Force elements and the one map from element forces to generalized forces.
+"""Force elements: force along a path (muscles, ligaments), a couple between two body frames
+(bushings), a point force (external load) or a field (gravity).
 
-Every element here is a force along a path (muscles, ligaments), a couple between two body
-frames (bushings), a point force (external load) or a field (gravity). Each maps to generalized
-forces by virtual power, tau = J^T f, computed as a vector-Jacobian product of the element's
-kinematics (``jax.vjp``), so that no Jacobian matrix is formed:
+The vector field maps every element's force to body wrenches and generalized forces
+(``neckjax.simulate.ode.body_wrenches``). The maps here are independent ones by virtual power,
+computed as vector-Jacobian products (``jax.vjp``), for the static balance and the checks:
 
-- path tension F (N):            tau = -(dl/dq)^T F
-- point force f (N, ground):     tau = (dx/dq)^T f
 - gravity:                       tau = -(dV/dq),  V = -sum m g . c
 - bushing couple f (on angles):  tau = (dtheta/dq)^T f
 """
@@ -25,20 +23,7 @@ from . import (
     ligament,  # noqa: F401
 )
 
-__all__ = ["path_generalized_forces", "point_generalized_forces", "gravity_generalized_forces",
-           "bushing_generalized_forces", "bushing_deflections", "body_coms", "potential_energy"]
-
-
-def path_generalized_forces(length_fn, q, tension):
-    """tau = -(dl/dq)^T F for paths of lengths ``length_fn(q)`` carrying tensions ``tension``."""
-    _, pullback = jax.vjp(length_fn, q)
-    return -pullback(tension)[0]
-
-
-def point_generalized_forces(model: Model, q, body: int, point, force_ground):
-    """tau = (dx/dq)^T f of a force ``force_ground`` (N, ground) at ``point`` (m) of ``body``."""
-    _, pullback = jax.vjp(lambda x: K.body_points(model, x, (body,), point[None])[0], q)
-    return pullback(force_ground)[0]
+__all__ = ["gravity_generalized_forces", "bushing_generalized_forces", "bushing_deflections", "body_coms", "potential_energy"]
 
 
 def body_coms(model: Model, q):

@@ -16,11 +16,12 @@ from .ode import (  # noqa: F401
     body_wrenches,
     element_forces,
     element_kinematics,
-    generalized_forces,
     initial_state,
     make_solver,
     simulate,
     simulate_batch,
     stack,
+    stages,
+    tree_of,
     vector_field,
 )

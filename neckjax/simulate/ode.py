@@ -324,13 +324,6 @@ def body_wrenches(model: Model, options: Options, kin: ElementKinematics, forces
     return W
 
 
-def generalized_forces(model: Model, options: Options, scenario: Scenario, t, q, u, fiber):
-    """Sum of the generalized forces of every active element (n_dof,): tau = sum_b J_b^T W_b."""
-    kin = element_kinematics(model, scenario, options, q, u)
-    forces = element_forces(model, options, scenario, t, kin, fiber)
-    return jnp.einsum("bsk,bs->k", kin.J, body_wrenches(model, options, kin, forces))
-
-
 def tree_of(model):
     """The kinematic tree a model moves and the map of its coordinates: ``(tree, P)``, with
     ``P`` None for the 20-DOF model (its coordinates are the tree's) and the constant (24, 6)
