@@ -456,5 +456,5 @@ def test_string_where_list_expected(tmp_path, model):
     from neckjax.sweep.plan import make_plan
 
     spec = {"cohort": str(_small_cohort(tmp_path)), "subjects": "SYN01"}
-    with pytest.raises(ValueError, match="subjects must be a list of strings, got 'SYN01'"):
+    with pytest.raises(ValueError, match="subjects: must be a list of strings, got 'SYN01'"):
         make_plan(model, spec, log=lambda *a: None)

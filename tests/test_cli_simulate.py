@@ -63,10 +63,11 @@ def _bad_load(**kw):
     (short(scale={"E_lin:XYZ": 1.2}), "unknown scale key"),
     (short(scale={"stiffness": 1.2}), "unknown scale key"),
     (_bad_load(t=[0.03, 0.02], force=[[1, 0, 0], [2, 0, 0]]), "must be increasing"),
-    (_bad_load(t=[0.03, float("nan")], force=[[1, 0, 0], [2, 0, 0]]), "NaN"),
-    (short(t_end=-0.3), "t_end must be positive"),
-    (short(model={"muscles": "elastic"}), "muscles must be one of"),
-    (short(activation={"default": 1.5}), "activations must lie in"),
+    (_bad_load(t=[0.03, float("nan")], force=[[1, 0, 0], [2, 0, 0]]), "load.t[1]: must be a finite number, got nan"),
+    (short(t_end=-0.3), "t_end: must be positive, got -0.3"),
+    (short(model={"muscles": "elastic"}),
+     "model.muscles: must be one of 'none', 'rigid' or 'compliant', got 'elastic'"),
+    (short(activation={"default": 1.5}), "activation.default: must be <= 1, got 1.5"),
     (short(unknown_field=1), "unknown field"),
 ])
 def test_bad_scenarios(tmp_path, capsys, spec, message):

@@ -118,13 +118,15 @@ def test_cli_spec_errors(tmp_path, capsys):
     cases = [({"scenarios": [push("a", (1, 0, 0))], "bogus": 1}, "unknown field"),
              ({"scenarios": [push("a", (1, 0, 0))], "scale": {"list": [{"E_lin": 0}]}}, "positive"),
              ({"scenarios": [push("a", (1, 0, 0))], "scale": {"list": [{"nope": 2}]}}, "unknown scale key"),
-             ({"cohort": "default", "conditions": ["sideways"]}, "unknown condition"),
+             ({"cohort": "default", "conditions": ["sideways"]}, "conditions[0]: must be one of 'extension_relaxed'"),
              ({"cohort": "default", "scenarios": []}, "either"),
              ({"scenarios": [push("a", (1, 0, 0)), dict(push("b", (1, 0, 0)), t_end=0.04)]}, "output times"),
              ({"scenarios": [push("a", (1, 0, 0))], "precision": "float16"}, "precision"),
-             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"pcoeff": -0.1}}, "pcoeff must not be negative"),
-             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"icoeff": 0}}, "icoeff must be positive"),
-             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"name": "euler"}}, "solver must be one of")]
+             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"pcoeff": -0.1}},
+              "solver.pcoeff: must not be negative, got -0.1"),
+             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"icoeff": 0}}, "solver.icoeff: must be positive, got 0"),
+             ({"scenarios": [push("a", (1, 0, 0))], "solver": {"name": "euler"}},
+              "solver.name: must be one of 'tsit5'")]
     for spec, msg in cases:
         p = tmp_path / "spec.json"
         p.write_text(json.dumps(spec))

@@ -24,12 +24,16 @@ its root (Featherstone's moving base), so the coordinates ``q`` stay relative to
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+from pydantic import Field
 
+from ..core.schemas import Schema, Vec3, validate
 from ..core.spatial import axis_angle
 
 TORSO_COORDINATES = ("spine_tx", "spine_ty", "spine_tz", "gndpitch", "gndroll", "gndyaw")
@@ -125,17 +129,6 @@ def base_motion(motion: TorsoMotion, t):
     return R, v_base, a_base
 
 
-def _np(x, what, where, shape_tail):
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: torso.{what} must be numbers") from None
-    if a.shape[1:] != shape_tail or not np.all(np.isfinite(a)):
-        raise ValueError(f"{where}: torso.{what} must be finite numbers of shape (n,{','.join(map(str, shape_tail))}), "
-                         f"got shape {a.shape}")
-    return a
-
-
 def _from_accelerations(t, acc, v0):
     """Knots of the exact double integral of piecewise-linear accelerations (x(t0) = 0)."""
     n = t.size
@@ -158,9 +151,6 @@ def _from_values(t, val):
     return val.copy(), s(t, 1), s(t, 2)
 
 
-TORSO_KEYS = {"t", "acceleration", "displacement", "velocity", "angular_acceleration", "rotation",
-              "angular_velocity", "point", "sled_acceleration", "axes", "units"}
-
 # Axes a sled test's channels may be given in: rows [X, Y, Z] (and rotations about X, Y, Z), as
 # the model's axes of each (a signed permutation: model vector = P @ sled-axes vector).
 AXES = {
@@ -180,6 +170,51 @@ MAX_ANGLE = np.pi  # rad, torso rotation from upright
 MAX_ACCELERATION = 5000.0  # m/s^2 (about 510 g)
 
 
+Rows = list[Vec3]  # one [x, y, z] per sample time
+
+
+class TorsoUnits(Schema):
+    """Units of a torso motion's series (SI by default)."""
+
+    time: Literal[tuple(UNITS["time"])] = Field("s", description="Unit of t.")
+    length: Literal[tuple(UNITS["length"])] = Field("m", description="Unit of displacement, velocity "
+                                                    "(per time unit) and point.")
+    angle: Literal[tuple(UNITS["angle"])] = Field("rad", description="Unit of rotation, angular_velocity and "
+                                                  "angular_acceleration (per time unit, squared).")
+    acceleration: Literal[tuple(UNITS["acceleration"])] = Field("m/s^2", description="Unit of acceleration and "
+                                                                "sled_acceleration.")
+
+
+class TorsoSpec(Schema):
+    """A prescribed torso motion (sled tests): translation and rotation of the torso as time series,
+    one [x, y, z] row per time in each series. Either part may be left out. Outside the samples the
+    torso moves on at constant rates."""
+
+    t: Annotated[list[float], Field(min_length=1)] = Field(description="Sample times (s), increasing.")
+    acceleration: Rows = Field(None, description="Translation as accelerations (m/s^2, ground frame; linear "
+                               "between samples, zero outside them), integrated exactly twice from velocity. "
+                               "Not with displacement or sled_acceleration.")
+    displacement: Rows = Field(None, description="Translation as displacements (m; their natural cubic spline); "
+                               "relative to the sled when sled_acceleration is given.")
+    velocity: Vec3 = Field(None, description="Rate of the translation at t[0] (m/s; with acceleration only), "
+                           "default [0, 0, 0].")
+    angular_acceleration: Rows = Field(None, description="Rotation as second derivatives of the three angles "
+                                       "(rad/s^2), from angular_velocity, upright at t[0]. Not with rotation.")
+    rotation: Rows = Field(None, description="Rotation as the three angles from upright (rad; their natural "
+                           "cubic spline).")
+    angular_velocity: Vec3 = Field(None, description="Rates of the angles at t[0] (rad/s; with "
+                                   "angular_acceleration only), default [0, 0, 0].")
+    point: Vec3 = Field([0.0, 0.0, 0.0], description="The point whose translation is given (m, the model's torso "
+                        "frame). The T1-C7 joint centre is [-0.0475, 0.3613, 0].")
+    sled_acceleration: Rows = Field(None, description="The sled pulse (inertial): the torso moves with the sled "
+                                    "plus displacement.")
+    axes: Literal[tuple(AXES)] = Field("model", description="What a row's X, Y, Z are: the model's axes (x "
+                                       "anterior, y superior, z right), X forward Y left Z up (the NBDL data) or "
+                                       "SAE J211 (X forward, Y right, Z down); rotations are about those axes.")
+    units: TorsoUnits = Field(default_factory=TorsoUnits, description="Units of the series (SI by default).")
+
+
+
 def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> TorsoMotion:
     """Validate a scenario's ``"torso"`` object and build its :class:`TorsoMotion`.
 
@@ -194,28 +229,12 @@ def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> Torso
     R = Rz Rx Ry there); ``units``: of time, length, angle, acceleration (:data:`UNITS`; SI by
     default). Missing translation or rotation: none.
     """
-    if not isinstance(spec, dict) or set(spec) - TORSO_KEYS:
-        bad = sorted(set(spec) - TORSO_KEYS) if isinstance(spec, dict) else spec
-        raise ValueError(f"{where}: torso: unknown field(s) {bad}; fields: {sorted(TORSO_KEYS)}")
-    if "t" not in spec:
-        raise ValueError(f"{where}: torso.t (sample times, s) is missing")
-    axes = spec.get("axes", "model")
-    if axes not in AXES:
-        raise ValueError(f"{where}: torso.axes must be one of {sorted(AXES)}, got {axes!r}")
-    P = AXES[axes]
-    units = spec.get("units", {})
-    if not isinstance(units, dict) or set(units) - set(UNITS):
-        raise ValueError(f"{where}: torso.units must be an object with keys {sorted(UNITS)}, got {units!r}")
-    factor = {}
-    for k, choices in UNITS.items():
-        u = units.get(k, next(iter(choices)))
-        if u not in choices:
-            raise ValueError(f"{where}: torso.units.{k} must be one of {sorted(choices)}, got {u!r}")
-        factor[k] = choices[u]
+    # the given series, the defaults of the rest (point, axes, units)
+    spec = {k: v for k, v in validate(TorsoSpec, spec, where, "torso").model_dump().items() if v is not None}
+    P = AXES[spec["axes"]]
+    factor = {k: UNITS[k][u] for k, u in spec["units"].items()}
     f_t, f_l, f_a, f_acc = factor["time"], factor["length"], factor["angle"], factor["acceleration"]
-    t = _np(spec["t"], "t", where, ()) * f_t
-    if t.ndim != 1 or t.size == 0:
-        raise ValueError(f"{where}: torso.t must be a non-empty list of times")
+    t = np.asarray(spec["t"], dtype=float) * f_t
     if np.any(np.diff(t) <= 0):
         i = int(np.argmax(np.diff(t) <= 0)) + 1
         raise ValueError(f"{where}: torso.t must be increasing (sample {i}: {t[i]} after {t[i - 1]})")
@@ -227,7 +246,7 @@ def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> Torso
               "angular_acceleration": f_a / f_t ** 2, "rotation": f_a, "angular_velocity": f_a / f_t}
 
     def series(key):
-        arr = _np(spec[key], key, where, (3,))
+        arr = np.asarray(spec[key], dtype=float)
         if arr.shape[0] != t.size:
             raise ValueError(f"{where}: torso.{key} must hold one [x, y, z] per time ({t.size}), got {arr.shape[0]}")
         return (arr * scales[key]) @ P.T
@@ -241,16 +260,14 @@ def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> Torso
             raise ValueError(f"{where}: torso.{rate_key} goes with torso.{acc_key} (a spline of "
                              f"{val_key} sets its own rates)")
         if acc_key in spec:
-            v0 = _np(spec.get(rate_key, [0.0, 0.0, 0.0]), rate_key, where, ())
-            if v0.shape != (3,):
-                raise ValueError(f"{where}: torso.{rate_key} must be [x, y, z]")
+            v0 = np.asarray(spec.get(rate_key, [0.0, 0.0, 0.0]), dtype=float)
             parts.append(_from_accelerations(t, series(acc_key), P @ (v0 * scales[rate_key])))
         elif val_key in spec:
             parts.append(_from_values(t, series(val_key)))
         else:
             z = np.zeros((t.size, 3))
             parts.append((z, z, z))
-    if axes != "model":  # rows: angles about X, Y, Z, now about the model's x, y, z -> (gndpitch, gndroll,
+    if spec["axes"] != "model":  # rows: angles about X, Y, Z, now about the model's x, y, z -> (gndpitch, gndroll,
         # gndyaw) about z, x, y. In the model's axes the rows are the ground joint's coordinates themselves.
         parts[1] = tuple(p[:, [2, 0, 1]] for p in parts[1])
     if "sled_acceleration" in spec:
@@ -269,9 +286,7 @@ def build_torso_motion(spec: dict, where: str = "scenario", dtype=None) -> Torso
         if name == "acceleration" and np.abs(arr).max() > MAX_ACCELERATION:
             raise ValueError(f"{where}: torso acceleration reaches {np.abs(arr).max():.3g} m/s^2 (over "
                              f"{MAX_ACCELERATION:g}): wrong units? (torso.units.acceleration: \"g\")")
-    point = _np(spec.get("point", [0.0, 0.0, 0.0]), "point", where, ())
-    if point.shape != (3,):
-        raise ValueError(f"{where}: torso.point must be [x, y, z] (m, torso frame)")
+    point = np.asarray(spec["point"], dtype=float)
     if np.abs(point).max() > 1.0:
         raise ValueError(f"{where}: torso.point is in metres in the model's torso frame, got {point.tolist()}")
 

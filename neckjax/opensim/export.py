@@ -334,7 +334,8 @@ def export_osim(model, out, osim_path=None, muscles: str = "rigid", bushings: bo
 # --- command line -----------------------------------------------------------------------------
 
 def parse_scale(text: str | None) -> dict:
-    """``--scale``: a JSON object ``{key: factor}``, or the name of a JSON file holding one."""
+    """``--scale``: a JSON object ``{key: factor}`` of positive factors, or the name of a JSON file holding
+    one (a fitted.json's ``loss`` entry is ignored)."""
     if not text:
         return {}
     p = Path(text)
@@ -343,9 +344,12 @@ def parse_scale(text: str | None) -> dict:
         scale = json.loads(src)
     except json.JSONDecodeError as e:
         raise ValueError(f"--scale: not a JSON object or JSON file ({e})") from None
-    if not isinstance(scale, dict):
-        raise ValueError("--scale: must be a JSON object {key: factor}")
-    return scale
+    from ..core.schemas import validate
+    from ..simulate.schemas import SCALE
+
+    if isinstance(scale, dict):
+        scale.pop("loss", None)  # a fitted.json's final loss
+    return {k: float(v) for k, v in validate(SCALE, scale, "--scale").items()}
 
 
 def _cmd_export_osim(args) -> int:
@@ -355,15 +359,12 @@ def _cmd_export_osim(args) -> int:
     enable_x64("float64")
     from ..core.outputs import claim_file
     from ..model.build import load_model, scale_mask, scale_model
-    from ..simulate.scenario import number
 
     claim_file(args.out, args.force, suffix=".osim")  # before anything is built
     scale = parse_scale(args.scale)
     model = load_model(args.params)
-    for key, v in scale.items():
+    for key in scale:
         scale_mask(model, key)
-        if number(v, f"--scale: {key}") <= 0:
-            raise ValueError(f"--scale: {key} must be positive, got {v}")
     if (args.cohort is None) != (args.subject is None):
         raise CommandError("--cohort and --subject go together")
     try:  # after the checks of the arguments, which need no OpenSim

@@ -10,16 +10,6 @@ from ..batch.lanes import cast
 from .spec import check_spec, scale_points
 
 
-def _str_list(value, where: str) -> list[str]:
-    """A JSON list of strings (a string where a list is expected is an error, not its characters)."""
-    from pydantic import TypeAdapter, ValidationError
-
-    try:
-        return TypeAdapter(list[str]).validate_python(value, strict=True)
-    except ValidationError:
-        raise ValueError(f"{where} must be a list of strings, got {value!r}") from None
-
-
 @dataclass
 class BaseRun:
     """One base run (subject x condition, or one scenario): its model, scenario and study run."""
@@ -119,30 +109,18 @@ def make_plan(base, spec: dict, where: str = "sweep spec", log=print) -> Plan:
         from ..params.cohort_io import default_cohort_dir, read_cohort
         from ..study import runs as S
 
-        cdir = spec["cohort"]
-        if cdir not in (None, "default") and not isinstance(cdir, str):
-            raise ValueError(f"{where}: cohort must be \"default\" or a directory")
+        cdir = spec["cohort"]  # the spec's structure, types and ranges: checked by check_spec
         cohort = read_cohort(default_cohort_dir() if cdir in (None, "default") else cdir)
-        subjects = _str_list(spec.get("subjects", list(cohort.subjects["subject"])), f"{where}: subjects")
-        conditions = _str_list(spec.get("conditions", list(S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS)),
-                               f"{where}: conditions")
-        all_conds = S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS
-        for c in conditions:
-            if c not in all_conds:
-                raise ValueError(f"{where}: unknown condition {c!r}; conditions: {', '.join(all_conds)}")
+        subjects = spec.get("subjects", list(cohort.subjects["subject"]))
+        conditions = spec.get("conditions", list(S.MILD_CONDITIONS + S.FOOTBALL_CONDITIONS))
         missing = [s for s in subjects if s not in set(cohort.subjects["subject"])]
         if missing:
             raise ValueError(f"{where}: subject(s) {missing} are not in the cohort")
         if not subjects or not conditions:
             raise ValueError(f"{where}: subjects and conditions must not be empty")
         muscles = spec.get("muscles", "rigid")
-        if muscles not in ("rigid", "compliant", "none"):
-            raise ValueError(f"{where}: muscles must be \"rigid\", \"compliant\" or \"none\"")
         t_end = spec.get("t_end", S_metrics.PRELOAD_S + S_metrics.DURATION_S)
         dt = spec.get("output_dt", 0.001)
-        for name, v in (("t_end", t_end), ("output_dt", dt)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-                raise ValueError(f"{where}: {name} must be a positive number, got {v!r}")
         from ..params.tables import check_memory, run_bytes
 
         n_out = int(round(float(t_end) / float(dt))) + 1
