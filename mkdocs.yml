@@ -14,6 +14,7 @@ nav:
   - Home: index.md
   - The model: model.md
   - Formats: formats.md
+  - JSON Schemas of the inputs: schemas.md
   - The study: study.md
   - Planar runs: planar-runs.md
   - Study next to the paper: study-comparison.md

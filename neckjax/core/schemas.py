@@ -20,7 +20,10 @@ SCHEMA_KEY = "$schema"  # an editor's pointer to the JSON Schema, accepted and i
 
 
 def _no_null_defaults(schema: dict) -> None:
-    """An optional field without a default (absent: not given) shows no ``"default": null``."""
+    """An optional field without a default (absent: not given) shows no ``"default": null``; a
+    docstring's line breaks are not kept in the description."""
+    if "description" in schema:
+        schema["description"] = " ".join(schema["description"].split())
     for p in schema.get("properties", {}).values():
         if "default" in p and p["default"] is None:
             del p["default"]
@@ -69,11 +72,21 @@ NonNegative = Annotated[float, Field(ge=0)]
 PositiveInt = Annotated[int, Field(gt=0)]
 
 
+def _as_list(v):
+    """A tuple or an array (Python callers) as the JSON list it stands for."""
+    if isinstance(v, tuple):
+        return list(v)
+    if hasattr(v, "tolist") and getattr(v, "ndim", 0) > 0:
+        return v.tolist()
+    return v
+
+
 def expect_list(text: str, length: int | None = None):
     """A BeforeValidator refusing anything but a list (of ``length`` items) with ``must be <text>``
     (where pydantic would say only "a list" or give the length)."""
 
     def check(v):
+        v = _as_list(v)
         if not isinstance(v, list) or length is not None and len(v) != length:
             raise PydanticCustomError("expected", "must be {text}", {"text": text})
         return v
@@ -81,7 +94,10 @@ def expect_list(text: str, length: int | None = None):
     return BeforeValidator(check)
 
 
+AsList = BeforeValidator(_as_list)
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3), expect_list("[x, y, z]", 3)]
+Numbers = Annotated[list[float], AsList]  # a JSON list of numbers (a tuple or an array from Python)
+Rows = Annotated[list[Vec3], AsList]  # [[x, y, z], ...]
 StrList = Annotated[list[str], expect_list("a list of strings")]
 
 

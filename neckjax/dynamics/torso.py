@@ -33,7 +33,7 @@ import numpy as np
 from jaxtyping import Array, Float
 from pydantic import Field
 
-from ..core.schemas import Schema, Vec3, validate
+from ..core.schemas import Numbers, Rows, Schema, Vec3, validate
 from ..core.spatial import axis_angle
 
 TORSO_COORDINATES = ("spine_tx", "spine_ty", "spine_tz", "gndpitch", "gndroll", "gndyaw")
@@ -170,8 +170,6 @@ MAX_ANGLE = np.pi  # rad, torso rotation from upright
 MAX_ACCELERATION = 5000.0  # m/s^2 (about 510 g)
 
 
-Rows = list[Vec3]  # one [x, y, z] per sample time
-
 
 class TorsoUnits(Schema):
     """Units of a torso motion's series (SI by default)."""
@@ -190,7 +188,7 @@ class TorsoSpec(Schema):
     one [x, y, z] row per time in each series. Either part may be left out. Outside the samples the
     torso moves on at constant rates."""
 
-    t: Annotated[list[float], Field(min_length=1)] = Field(description="Sample times (s), increasing.")
+    t: Annotated[Numbers, Field(min_length=1)] = Field(description="Sample times (s), increasing.")
     acceleration: Rows = Field(None, description="Translation as accelerations (m/s^2, ground frame; linear "
                                "between samples, zero outside them), integrated exactly twice from velocity. "
                                "Not with displacement or sled_acceleration.")

@@ -10,7 +10,8 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from ..core.schemas import NonNegative, Positive, PositiveInt, Schema, StrList, TopLevel, Vec3, adapter, either
+from ..core.schemas import (NonNegative, Numbers, Positive, PositiveInt, Rows, Schema, StrList, TopLevel, Vec3,
+                            adapter, either)
 from ..dynamics.torso import TorsoSpec
 from ..params.tables import NAME_PATTERN
 from .ode import MUSCLE_MODES, SOLVER_NAMES
@@ -50,8 +51,8 @@ class Load(Schema):
     point: either("\"com\" or [x, y, z]", str=Literal["com"], list=Vec3) = Field(
         "com", description="Where on the body: \"com\" (its mass centre) or [x, y, z] (m, body frame).")
     frame: Literal["ground", "body"] = Field("ground", description="The frame the force is given in.")
-    t: Annotated[list[float], Field(min_length=1)] = Field([0.0], description="Sample times (s), increasing.")
-    force: list[Vec3] = Field([[0.0, 0.0, 0.0]], description="One [fx, fy, fz] (N) per sample time.")
+    t: Annotated[Numbers, Field(min_length=1)] = Field([0.0], description="Sample times (s), increasing.")
+    force: Rows = Field([[0.0, 0.0, 0.0]], description="One [fx, fy, fz] (N) per sample time.")
 
 
 class Solver(Schema):

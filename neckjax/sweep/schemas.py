@@ -84,5 +84,5 @@ class SweepSpec(TopLevel):
 
 def sweep_spec_schema() -> dict:
     """The JSON Schema of a sweep spec file."""
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "neckjax sweep spec",
-            **SweepSpec.model_json_schema()}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
+            **SweepSpec.model_json_schema(), "title": "neckjax sweep spec"}
