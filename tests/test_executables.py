@@ -97,7 +97,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from neckjax.executables import compile_cached, program_key
+from neckjax.core.executables import compile_cached, program_key
 
 cache, mode = sys.argv[1], sys.argv[2]
 jax.config.update("jax_compilation_cache_dir", cache)

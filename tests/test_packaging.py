@@ -199,7 +199,9 @@ def test_import_osim_without_path_gives_the_packaged_tables(tmp_path, capsys):
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always")  # Table S1's three inertias that break the triangle inequality
         assert main(["import-osim", "--out", str(tmp_path)]) == 0, capsys.readouterr().err
-    written = sorted(p.name for p in tmp_path.iterdir())
+    from neckjax.core.outputs import MANIFEST
+
+    written = sorted(p.name for p in tmp_path.iterdir() if p.name != MANIFEST)
     assert {"bodies.csv", "joints.csv", "coordinates.csv", "muscles.csv", "muscle_path_points.csv",
             "bushings.csv", "source.json"} <= set(written)
     for name in written:
@@ -210,7 +212,7 @@ def test_import_osim_without_path_gives_the_packaged_tables(tmp_path, capsys):
 def test_simulate_example_option(capsys, monkeypatch):
     """``simulate --example NAME`` reads the packaged scenario; it and a SCENARIO path exclude
     each other; an unknown name is refused naming the known ones; --help lists them."""
-    import neckjax.params.tables
+    import neckjax.simulate.scenario
 
     seen = []
 
@@ -218,7 +220,7 @@ def test_simulate_example_option(capsys, monkeypatch):
         seen.append(Path(path))
         raise ValueError("stopped after reading the path")
 
-    monkeypatch.setattr(neckjax.params.tables, "read_scenarios", stop)
+    monkeypatch.setattr(neckjax.simulate.scenario, "read_scenarios", stop)
     assert main(["simulate", "--example", "posterior_impact", "--out", "unused"]) == 2
     assert seen == [resources.EXAMPLES_DIR / "posterior_impact.json"]
     capsys.readouterr()
