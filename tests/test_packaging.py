@@ -150,7 +150,7 @@ def test_import_is_light_and_names_resolve():
 
 FAKE_MAIN = """
 import os, sys
-import neckjax.cli as cli
+import neckjax.cli.commands as cli
 
 
 def fake_main(argv=None):
