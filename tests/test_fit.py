@@ -289,6 +289,7 @@ def test_kinematics_gradient_equals_central_differences(recovery_files, t_end, t
     np.testing.assert_allclose(g, fd, rtol=1e-5)
 
 
+@pytest.mark.slow  # ten L-BFGS steps through 300 ms impacts (~10 min on two cores)
 def test_kinematics_recovery_from_the_command_line(recovery_files, capsys):
     """Must-show: fit m_rate and E_lin:AF from all factors 1 to the trajectory simulated with
     x0.5 and x1.3 -> both recovered within 2 % (measured: better than 1e-4)."""
