@@ -263,11 +263,12 @@ def fourth_order_difference(f, x, h):
     return np.array(out)
 
 
-@pytest.mark.parametrize("t_end", [0.1, pytest.param(0.3, marks=pytest.mark.slow)])
-def test_kinematics_gradient_equals_central_differences(recovery_files, t_end, tmp_path):
+@pytest.mark.parametrize("t_end, per_key", [(0.1, False), pytest.param(0.3, True, marks=pytest.mark.slow)])
+def test_kinematics_gradient_equals_central_differences(recovery_files, t_end, per_key, tmp_path):
     """The fitter's gradient (reverse mode through the solve) against central differences of the
     same loss, float64: within 1e-5 relative. The default run fits the first 100 ms of the
-    measured trajectory (70 ms of the load), the slow tier all 300 ms. C1-smooth ligament law (the
+    measured trajectory (70 ms of the load) and checks the derivative along one direction that
+    moves every key (four solves instead of twelve); the slow tier all 300 ms, key by key. C1-smooth ligament law (the
     exact law's kinks sit at the rest lengths, where the neutral posture puts every element, and
     make the derivative of the discrete solution ill-defined) and a tight tolerance, so that the
     differences are not drowned by the adaptive solver's noise (~rtol / h; h = 2e-4, where the
@@ -285,8 +286,15 @@ def test_kinematics_gradient_equals_central_differences(recovery_files, t_end, t
     f = objective(pr, FitSettings())
     z0 = jnp.array([0.05, -0.05, 0.02])
     g = np.asarray(jax.jit(jax.grad(f))(z0))
-    fd = fourth_order_difference(jax.jit(f), z0, 2e-4)
-    np.testing.assert_allclose(g, fd, rtol=1e-5)
+    if per_key:
+        fd = fourth_order_difference(jax.jit(f), z0, 2e-4)
+        np.testing.assert_allclose(g, fd, rtol=1e-5)
+    else:
+        v = np.array([0.6, -0.5, 0.62]) / np.linalg.norm([0.6, -0.5, 0.62])
+        fv = jax.jit(lambda s: f(z0 + s[0] * v))
+        fd = fourth_order_difference(fv, np.zeros(1), 2e-4)[0]
+        print("directional derivative: reverse mode", g @ v, "differences", fd)
+        np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
 
 
 @pytest.mark.slow  # ten L-BFGS steps through 300 ms impacts (~10 min on two cores)
