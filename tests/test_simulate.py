@@ -106,8 +106,11 @@ def _loss_fn(model, sc, opt, target, keys):
     return loss
 
 
-def test_trajectory_gradients_equal_finite_differences(model):
-    """d loss / d log(factor) for ligament and muscle parameters through a 100 ms impact."""
+@pytest.mark.parametrize("per_key", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_trajectory_gradients_equal_finite_differences(model, per_key):
+    """d loss / d log(factor) for ligament and muscle parameters through a 100 ms impact: along
+    one direction that moves every factor (two solves) in the default tier, factor by factor
+    (eight solves) in the slow tier."""
     spec = json.loads((DATA / "twin" / "rigid_posterior.json").read_text())
     spec["model"]["ligaments"] = True
     spec["t_end"] = 0.1
@@ -122,9 +125,15 @@ def test_trajectory_gradients_equal_finite_differences(model):
     # h = 1e-3: truncation ~h^2 ~ 1e-6 relative; smaller h meets the adaptive solver's noise
     # (~rtol / h) and kinks of the exact ligament law.
     h = 1e-3
-    fd = np.array([(loss(x0.at[i].set(h)) - loss(x0.at[i].set(-h))) / (2 * h) for i in range(len(keys))])
-    print("grad", g, "fd", fd)
-    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+    if per_key:
+        fd = np.array([(loss(x0.at[i].set(h)) - loss(x0.at[i].set(-h))) / (2 * h) for i in range(len(keys))])
+        print("grad", g, "fd", fd)
+        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+    else:
+        v = jnp.array([0.5, -0.4, 0.6, 0.45]) / np.linalg.norm([0.5, -0.4, 0.6, 0.45])
+        fd = float(loss(x0 + h * v) - loss(x0 - h * v)) / (2 * h)
+        print("directional derivative: reverse mode", g @ v, "differences", fd)
+        np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
 
 
 @pytest.mark.parametrize("muscles", ["rigid", pytest.param("compliant", marks=pytest.mark.slow)])
