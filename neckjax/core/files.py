@@ -17,17 +17,8 @@ def _umask_mode() -> int:
 
 def write_csv_atomic(df: pd.DataFrame, path: str | Path, **kw) -> None:
     """Write a CSV so that ``path`` holds either the old content or the whole new table."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        df.to_csv(tmp, index=False, float_format=kw.pop("float_format", "%.17g"), **kw)
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    text = df.to_csv(None, index=False, float_format=kw.pop("float_format", "%.17g"), **kw)
+    write_bytes_atomic(text.encode(), path)
 
 
 def write_bytes_atomic(data: bytes, path: str | Path) -> None:
