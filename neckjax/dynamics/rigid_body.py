@@ -246,24 +246,25 @@ def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None):
 
 
 def solve_spd(M, b):
-    """x = M^-1 b for a symmetric positive definite M: Gaussian elimination without pivoting
-    (none is needed for SPD matrices), unrolled over the static size, then back substitution.
+    """x = M^-1 b for a symmetric positive definite M: Gauss-Jordan elimination without pivoting
+    (none is needed for SPD matrices), one pivot per turn of a loop, so the program holds one
+    elimination step however large M is.
 
     Not LAPACK: jaxlib's CPU LAPACK kernels spread a vmapped batch over the host's thread pool and
     wait for it, which deadlocks when every pool thread is running a device's program (one host
     device per core, as ``neckjax.sweep.run`` uses).
     """
     n = M.shape[-1]
-    A = jnp.concatenate([M, b[:, None]], axis=1)
-    rows = []
-    for _ in range(n):
-        r = A[0] / A[0, 0]  # pivot row of the trailing system, normalised
-        rows.append(r)
-        A = A[1:, 1:] - jnp.outer(A[1:, 0], r[1:])
-    x = [rows[-1][-1]]
-    for r in reversed(rows[:-1]):  # x_j = r_j[-1] - sum_k r_j[k] x_k
-        x.insert(0, r[-1] - r[1:-1] @ jnp.stack(x))
-    return jnp.stack(x)
+    rows = jnp.arange(n)
+
+    def eliminate(k, A):
+        r = jax.lax.dynamic_index_in_dim(A, k, 0, keepdims=False)
+        r = r / jax.lax.dynamic_index_in_dim(r, k, 0, keepdims=False)  # pivot row, normalised
+        col = jnp.where(rows == k, 0.0, jax.lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
+        return jax.lax.dynamic_update_index_in_dim(A - jnp.outer(col, r), r, k, 0)
+
+    A = jax.lax.fori_loop(0, n, eliminate, jnp.concatenate([M, b[:, None]], axis=1))
+    return A[:, n]
 
 
 def coupled_accelerations(model: Model, P, q, qd, tau_full, free):

@@ -159,6 +159,9 @@ def tree_paths(topology):
 def frames_and_axes(model: Model, q: Q):
     """Body frames, and the ground-frame axis and centre of every dof, in one pass over the tree.
 
+    Every axis rotation of every joint is formed at once (Rodrigues on all joints' axes), and so
+    are their products within each joint; only the product along the tree is a loop over bodies.
+
     Returns:
         R (n_bodies, 3, 3), o (n_bodies, 3): as :func:`forward_kinematics`.
         W (n_dof, 3): world axis of each dof times its slope (angular velocity per unit rate).
@@ -166,22 +169,42 @@ def frames_and_axes(model: Model, q: Q):
     """
     t, J = model.topology, model.joints
     dt = J.axis.dtype
-    n = t.n_dof
-    Rs, ps = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dtype=dt)]
-    axes, centers = [None] * n, [None] * n
+    dof = np.asarray(t.axis_dof, dtype=np.int32)  # (n_joints, 3), -1 = locked axis
+    angle = J.slope * jnp.where(dof >= 0, q[np.maximum(dof, 0)], 0.0)
+    A = rotations(J.axis, angle)  # (n_joints, 3, 3, 3): each axis's rotation
+    # prefix products within a joint: the frame each axis is fixed in, relative to the joint frame
+    P1 = A[:, 0]
+    P2 = P1 @ A[:, 1]
+    local_axes = jnp.stack([J.axis[:, 0], jnp.einsum("jab,jb->ja", P1, J.axis[:, 1]),
+                            jnp.einsum("jab,jb->ja", P2, J.axis[:, 2])], axis=1)  # (n_joints, 3, 3)
+    R_MB = P2 @ A[:, 2] @ jnp.swapaxes(J.child_R, 1, 2)  # joint frame F -> body
+    Rs, ps, RF, cs = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dtype=dt)], [], []
     for i in range(1, len(t.body_names)):
         j, par = i - 1, t.parent[i]
         R = Rs[par] @ J.parent_R[j]
         c = Rs[par] @ J.parent_p[j] + ps[par]
-        for k, dof in enumerate(t.axis_dof[j]):
-            if dof >= 0:
-                axes[dof] = (R @ J.axis[j, k]) * J.slope[j, k]
-                centers[dof] = c
-                R = R @ axis_angle(J.axis[j, k], J.slope[j, k] * q[dof])
-        R_B = R @ J.child_R[j].T
+        R_B = R @ R_MB[j]
+        RF.append(R)
+        cs.append(c)
         Rs.append(R_B)
         ps.append(c - R_B @ J.child_p[j])
-    return jnp.stack(Rs), jnp.stack(ps), jnp.stack(axes), jnp.stack(centers)
+    RF, cs = jnp.stack(RF), jnp.stack(cs)
+    axes = jnp.einsum("jab,jkb->jka", RF, local_axes) * J.slope[..., None]  # (n_joints, 3, 3)
+    jk = [(j, k) for j in range(dof.shape[0]) for k in range(3) if dof[j, k] >= 0]
+    order = np.argsort([dof[j, k] for j, k in jk])
+    jj = np.asarray([jk[m][0] for m in order], dtype=np.int32)
+    kk = np.asarray([jk[m][1] for m in order], dtype=np.int32)
+    return jnp.stack(Rs), jnp.stack(ps), axes[jj, kk], cs[jj]
+
+
+def rotations(axis, angle):
+    """Rotation matrices of right-handed rotations by ``angle`` (rad) about unit ``axis``
+    (Rodrigues), batched: ``axis`` (..., 3), ``angle`` (...) -> (..., 3, 3)."""
+    from ..core.spatial import skew
+
+    Kx = skew(axis)
+    s, c = jnp.sin(angle)[..., None, None], jnp.cos(angle)[..., None, None]
+    return jnp.eye(3, dtype=Kx.dtype) + s * Kx + (1.0 - c) * (Kx @ Kx)
 
 
 def body_jacobians(topology, o, W, C):
