@@ -241,17 +241,24 @@ def test_fit_bad_input(case, tmp_path, capsys):
     assert not out.exists()
 
 
-@pytest.fixture(scope="module")
-def recovery_files(tmp_path_factory):
-    """A 300 ms posterior impact simulated with m_rate x0.5 and E_lin:AF x1.3 (the 'measured'
-    trajectory), written by the simulate command, and the same scenario without the factors."""
-    d = tmp_path_factory.mktemp("recovery")
+def write_recovery_files(d, t_end=None):
+    """A posterior impact simulated with m_rate x0.5 and E_lin:AF x1.3 (the 'measured'
+    trajectory, ``d/measured/trajectory.csv``), written by the simulate command, and the same
+    scenario without the factors (``d/scenario.json``); ``t_end``: a shorter impact."""
     spec = json.loads((example_path("posterior_impact")).read_text())
+    if t_end is not None:
+        spec["t_end"] = t_end
     (d / "scenario.json").write_text(json.dumps(spec))
     truth = dict(spec, scale={"m_rate": 0.5, "E_lin:AF": 1.3})
     (d / "truth.json").write_text(json.dumps(truth))
     assert main(["simulate", str(d / "truth.json"), "--out", str(d / "measured"), "--quiet"]) == 0
     return d
+
+
+@pytest.fixture(scope="module")
+def recovery_files(tmp_path_factory):
+    """The whole 300 ms recovery case (:func:`write_recovery_files`)."""
+    return write_recovery_files(tmp_path_factory.mktemp("recovery"))
 
 
 def fourth_order_difference(f, x, h):
@@ -263,29 +270,28 @@ def fourth_order_difference(f, x, h):
     return np.array(out)
 
 
-@pytest.mark.parametrize("t_end, per_key", [(0.1, False), pytest.param(0.3, True, marks=pytest.mark.slow)])
-def test_kinematics_gradient_equals_central_differences(recovery_files, t_end, per_key, tmp_path):
+@pytest.mark.parametrize("t_end, per_key", [(0.06, False), pytest.param(0.3, True, marks=pytest.mark.slow)])
+def test_kinematics_gradient_equals_central_differences(t_end, per_key, tmp_path):
     """The fitter's gradient (reverse mode through the solve) against central differences of the
-    same loss, float64: within 1e-5 relative. The default run fits the first 100 ms of the
-    measured trajectory (70 ms of the load) and checks the derivative along one direction that
-    moves every key (four solves instead of twelve); the slow tier all 300 ms, key by key. C1-smooth ligament law (the
+    same loss, float64: within 1e-5 relative. The default run fits a 60 ms impact (the first 30 ms
+    of the load; the references are causal, so a shorter window is the same check) along one
+    direction that moves every key (four solves instead of twelve); the slow tier all 300 ms, key
+    by key. C1-smooth ligament law (the
     exact law's kinks sit at the rest lengths, where the neutral posture puts every element, and
     make the derivative of the discrete solution ill-defined) and a tight tolerance, so that the
     differences are not drowned by the adaptive solver's noise (~rtol / h; h = 2e-4, where the
     fourth-order truncation error of this C2 loss is ~1e-6)."""
-    d = recovery_files
+    d = write_recovery_files(tmp_path, t_end)
     spec = json.loads((d / "scenario.json").read_text())
     spec["model"]["smooth_ligaments"] = True
     spec["solver"] = {"rtol": 1e-12, "atol": 1e-14, "max_steps": 200000}
-    spec["t_end"] = t_end
     (tmp_path / "scenario_smooth.json").write_text(json.dumps(spec))
-    measured = pd.read_csv(d / "measured" / "trajectory.csv")
-    measured[measured["time"] <= t_end + 1e-12].to_csv(tmp_path / "measured.csv", index=False)
-    pr = build_problem("kinematics", tmp_path / "measured.csv", ["m_rate", "E_lin:AF", "F0:SCM"],
+    pr = build_problem("kinematics", d / "measured" / "trajectory.csv", ["m_rate", "E_lin:AF", "F0:SCM"],
                        tmp_path / "scenario_smooth.json", log=_quiet)
     f = objective(pr, FitSettings())
     z0 = jnp.array([0.05, -0.05, 0.02])
     g = np.asarray(jax.jit(jax.grad(f))(z0))
+    assert np.all(np.abs(g) > 0), g  # every key moves the loss in this window
     if per_key:
         fd = fourth_order_difference(jax.jit(f), z0, 2e-4)
         np.testing.assert_allclose(g, fd, rtol=1e-5)
@@ -293,7 +299,7 @@ def test_kinematics_gradient_equals_central_differences(recovery_files, t_end, p
         v = np.array([0.6, -0.5, 0.62]) / np.linalg.norm([0.6, -0.5, 0.62])
         fv = jax.jit(lambda s: f(z0 + s[0] * v))
         fd = fourth_order_difference(fv, np.zeros(1), 2e-4)[0]
-        print("directional derivative: reverse mode", g @ v, "differences", fd)
+        print("gradient", g, "directional derivative: reverse mode", g @ v, "differences", fd)
         np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
 
 

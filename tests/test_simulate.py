@@ -108,12 +108,12 @@ def _loss_fn(model, sc, opt, target, keys):
 
 @pytest.mark.parametrize("per_key", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_trajectory_gradients_equal_finite_differences(model, per_key):
-    """d loss / d log(factor) for ligament and muscle parameters through a 100 ms impact: along
-    one direction that moves every factor (two solves) in the default tier, factor by factor
-    (eight solves) in the slow tier."""
+    """d loss / d log(factor) for ligament and muscle parameters through an impact: the first
+    30 ms of the load (60 ms) along one direction that moves every factor (two solves) in the
+    default tier, 70 ms of it (100 ms) factor by factor (eight solves) in the slow tier."""
     spec = json.loads((DATA / "twin" / "rigid_posterior.json").read_text())
     spec["model"]["ligaments"] = True
-    spec["t_end"] = 0.1
+    spec["t_end"] = 0.1 if per_key else 0.06
     spec["output_dt"] = 0.005
     sc, opt, _ = build_scenario(model, spec)
     opt = dataclasses.replace(opt, rtol=1e-11, atol=1e-13)
@@ -122,6 +122,7 @@ def test_trajectory_gradients_equal_finite_differences(model, per_key):
     loss = jax.jit(_loss_fn(model, sc, opt, target, keys))
     x0 = jnp.zeros(len(keys))
     g = np.asarray(jax.grad(loss)(x0))
+    assert np.all(np.abs(g) > 0), g  # every factor moves the loss
     # h = 1e-3: truncation ~h^2 ~ 1e-6 relative; smaller h meets the adaptive solver's noise
     # (~rtol / h) and kinks of the exact ligament law.
     h = 1e-3

@@ -287,19 +287,24 @@ def test_kept_plan_is_the_built_plan(model, tmp_path):
         jax.config.update("jax_compilation_cache_dir", was)
 
 
-def test_cohort_sweep_extension_runs_are_planar(model, tmp_path):
+@pytest.mark.parametrize("subjects", [["SYN01", "SYN02"], pytest.param(None, marks=pytest.mark.slow)])
+def test_cohort_sweep_extension_runs_are_planar(model, tmp_path, subjects):
     """Must show: a sweep of the default cohort reports peak_angle_x_rad = 0 (exactly) for every
     extension run; with "planar": false the same runs leave the sagittal plane. The first 100 ms
     (the pre-load and the first 20 ms of the rig pulse, which reaches its 50 N trigger at 80 ms)
-    keep it cheap: the locking holds from the first step."""
+    keep it cheap: the locking holds from the first step. Two subjects in the default tier, all
+    ten in the slow tier."""
     spec = {"cohort": "default", "conditions": ["extension_relaxed", "extension_cocontracted", "football_extension"],
             "t_end": 0.1, "output_dt": 0.002, "impulses": False, "lanes": 8}
+    if subjects:
+        spec["subjects"] = subjects
+    n = 3 * (len(subjects) if subjects else 10)
     W.run_sweep(model, spec, tmp_path / "planar", log=lambda *a: None)
     a = pd.read_csv(tmp_path / "planar" / "results.csv", comment="#")
-    assert len(a) == 30 and (a["status"] == 0).all()
+    assert len(a) == n and (a["status"] == 0).all()
     assert (a["peak_angle_x_rad"] == 0.0).all()
     assert (a["peak_angle_z_rad"] > 1e-3).all()  # they do move in the plane
     W.run_sweep(model, dict(spec, planar=False), tmp_path / "free", log=lambda *a: None)
     b = pd.read_csv(tmp_path / "free" / "results.csv", comment="#")
     print("free 3-D runs: peak_angle_x_rad", b["peak_angle_x_rad"].min(), "-", b["peak_angle_x_rad"].max())
-    assert (b["peak_angle_x_rad"] > 0.0).all()
+    assert len(b) == n and (b["peak_angle_x_rad"] > 0.0).all()
