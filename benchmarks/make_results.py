@@ -270,8 +270,33 @@ def section_throughput() -> str:
     return s + "\n" + sources(("bench_sweep_throughput.json", res))
 
 
+def section_kernel() -> str:
+    items = [(p.name, json.loads(p.read_text())) for p in sorted(RESULTS.glob("bench_kernel_*.json"))]
+    if not items:
+        return ""
+    items.sort(key=lambda it: it[1].get("date", ""))
+    s = "## The vector field (`bench_kernel.py`)\n\n"
+    s += ("One evaluation of kinematics, forces and dynamics: fixed torso, 72 rigid-tendon muscles, 80 "
+          "rate-dependent ligaments. Operations: those of the compiled program's entry computation "
+          "(fusions, dots, copies and transposes), gathers and scatters anywhere in it. Batch: "
+          f"`simulate_batch` of {items[0][1]['lanes']} impacts of 300 ms, rtol 1e-6. Each row is one "
+          "version of neckjax, measured one right after the other.\n\n")
+    rows = []
+    for name, r in items:
+        v, b = r["vector_field"], r["batch"]
+        o, on = v["ops"], v["lanes_ops"]
+        rows.append([f"{r['label']} ({r.get('commit') or '?'})", v["compile_s"], v["eval_us"],
+                     f"{o['entry_ops']} / {o['fusions']} / {o['dots']} / {o['copies']} / {o['gathers'] + o['scatters']}",
+                     v["lanes_eval_us"], f"{on['entry_ops']} / {on['fusions']} / {on['dots']}",
+                     r["pullback"]["compile_s"], b["compile_s"], b["run_s"], b["ms_per_step"], b["steps_max"]])
+    s += table(["version", "compile (s)", "eval, 1 lane (µs)", "ops / fusions / dots / copies / gathers+scatters",
+                f"eval, {items[0][1]['lanes']} lanes (µs)", f"ops / fusions / dots, {items[0][1]['lanes']} lanes",
+                "pullback compile (s)", "batch compile (s)", "batch run (s)", "ms per step", "steps"], rows)
+    return s + "\n" + sources(*items)
+
+
 def render() -> str:
-    parts = [HEADER, section_batches(), section_fit(), section_curve(), section_precision(), section_opensim(),
+    parts = [HEADER, section_kernel(), section_batches(), section_fit(), section_curve(), section_precision(), section_opensim(),
              section_commands(), section_resume(), section_throughput()]
     return "\n".join(p for p in parts if p)
 
