@@ -40,18 +40,21 @@ def test_head_kinematics_equal_finite_differences_of_the_pose(model, state):
     Richardson-extrapolated central differences (h = 1e-5 s and 2h, error O(h^4)) of the skull
     pose give the angular velocity and mass-centre velocity, and differences of those (computed
     at the neighbouring states) the angular and linear accelerations."""
+    import equinox as eqx
     import jax.numpy as jnp
 
     sc, opt, t, q, u = state
-    qdd = np.asarray(accelerations(t, State(q=jnp.asarray(q), u=jnp.asarray(u), fiber=jnp.zeros(0)), model, sc,
+    qdd = np.asarray(eqx.filter_jit(accelerations)(jnp.asarray(t), State(q=jnp.asarray(q), u=jnp.asarray(u), fiber=jnp.zeros(0)), model, sc,
                                    opt)[0])
     out = _samples(model, sc, opt, t, q, u)
     # a random state has q'' of order 1e4-1e5 rad/s^2 (the vertebrae are light): h well below u / q''
     h = 1e-5
     path = {s: (t + s, q + s * u + s * s / 2 * qdd, u + s * qdd) for s in (-2 * h, -h, 0.0, h, 2 * h)}
 
+    pose_at = eqx.filter_jit(skull_pose)  # compiled once: eager, the prescribed torso's motion is slow
+
     def pose(s):
-        R, c = skull_pose(model, sc, path[s][0], jnp.asarray(path[s][1]))
+        R, c = pose_at(model, sc, jnp.asarray(path[s][0]), jnp.asarray(path[s][1]))
         return np.asarray(R), np.asarray(c)
 
     def richardson(f):  # d/ds f at s = 0

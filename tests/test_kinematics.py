@@ -48,12 +48,15 @@ def test_muscle_lengths_and_speeds_equal_opensim(model, ref):
 
 def test_moment_arms_equal_finite_differences(model, ref):
     h = 1e-6
+    # compiled once (eager, the 80 evaluations per pose dispatch operation by operation: ~50 s)
+    arms = jax.jit(lambda x: (K.muscle_moment_arms(model, x), K.ligament_moment_arms(model, x)))
+    lengths = jax.jit(jax.vmap(lambda x: (K.muscle_lengths(model, x), K.ligament_lengths(model, x))))
     for q in ref["q"][:5]:
-        r = K.muscle_moment_arms(model, jnp.asarray(q))
-        rl = K.ligament_moment_arms(model, jnp.asarray(q))
+        r, rl = arms(jnp.asarray(q))
         E = np.eye(len(q)) * h
-        fd = np.stack([-(K.muscle_lengths(model, q + e) - K.muscle_lengths(model, q - e)) / (2 * h) for e in E], -1)
-        fdl = np.stack([-(K.ligament_lengths(model, q + e) - K.ligament_lengths(model, q - e)) / (2 * h) for e in E], -1)
+        (mp, lp), (mm, lm) = lengths(jnp.asarray(q + E)), lengths(jnp.asarray(q - E))
+        fd = -(np.asarray(mp) - np.asarray(mm)).T / (2 * h)
+        fdl = -(np.asarray(lp) - np.asarray(lm)).T / (2 * h)
         assert np.abs(r - fd).max() < 1e-8
         assert np.abs(rl - fdl).max() < 1e-8
 
