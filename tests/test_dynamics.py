@@ -87,11 +87,12 @@ def test_kinetic_energy_from_mass_matrix(model, ref):
     assert abs(D.kinetic_energy(model, q, u) - 0.5 * u @ M @ u) < 1e-14
 
 
-def _jacobian_qdd(model, q, u, tau, free=None):
+def _jacobian_qdd(model, q, u, tau, free=None, **base):
     from neckjax.kinematics import chain as K
 
     R, o, W, C = K.frames_and_axes(model, q)
-    return D.jacobian_dynamics(model, R, o, K.body_jacobians(model.topology, o, W, C), W, C, u, tau, free=free)
+    return D.jacobian_dynamics(model, R, o, K.body_jacobians(model.topology, o, W, C), W, C, u, tau, free=free,
+                               **base)
 
 
 def test_jacobian_dynamics_satisfies_opensim_equations_and_equals_aba(model, ref):
@@ -117,6 +118,21 @@ def test_locked_jacobian_dynamics_equals_locked_aba(model, ref):
         qdd = _jacobian_qdd(model, q, u, tau, free=free)
         assert np.all(np.asarray(qdd)[free == 0] == 0)
         assert rel_err(qdd, D.aba(model, q, u, tau, free=free)) < REL
+
+
+def test_moving_root_jacobian_dynamics_equals_aba(model, ref):
+    """A prescribed torso (the root's spatial velocity and acceleration): the Jacobian dynamics
+    with the root's accelerations equal Featherstone's ABA with a moving base, free and locked,
+    and the root's motion matters (the fixed-root answer is far off)."""
+    rng = np.random.default_rng(8)
+    for k in range(4):
+        free = np.ones(20) if k < 2 else (rng.random(20) > 0.4).astype(float)
+        q, u = jnp.asarray(ref["q"][k]), jnp.asarray(ref["u"][k] * free)
+        tau = jnp.asarray(rng.normal(0, 2, 20))
+        base = {"base_v": jnp.asarray(rng.normal(0, 3, 6)), "base_a": jnp.asarray(rng.normal(0, 50, 6))}
+        expected = D.aba(model, q, u, tau, free=free, **base)
+        assert rel_err(_jacobian_qdd(model, q, u, tau, free=free, **base), expected) < REL
+        assert rel_err(D.aba(model, q, u, tau, free=free), expected) > 1e-2
 
 
 def test_solve_spd_equals_lapack():

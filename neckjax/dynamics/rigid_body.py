@@ -194,8 +194,9 @@ def kinetic_energy(model: Model, q, qd):
     return 0.5 * qd @ (mass_matrix(model, q) @ qd)
 
 
-def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None):
-    """Forward dynamics qdd = M^-1 (tau - C) of the fixed-root tree from its ground-frame kinematics.
+def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None, base_v=None, base_a=None):
+    """Forward dynamics qdd = M^-1 (tau - C) of the tree from its kinematics in the root's frame:
+    a fixed root (ground), or a root moving as prescribed (``base_v``, ``base_a``).
 
     The same equations as :func:`aba`, assembled from the body Jacobians instead of a recursion
     (every step is one batched operation over bodies or dofs, which is what makes it cheap under
@@ -213,6 +214,13 @@ def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None):
         J: body Jacobians (:func:`neckjax.kinematics.chain.body_jacobians`).
         u, tau: coordinate rates and applied generalized forces (gravity included), (n_dof,).
         free: optional (n_dof,) 0/1 mask; dofs with 0 are locked (qdd = 0; they must have u = 0).
+        base_v, base_a: optional (6,) spatial velocity and acceleration of a moving root (a
+            prescribed torso; angular; linear of its origin), root coordinates, as :func:`aba`
+            takes them. The kinematics are then relative to the root, in its coordinates, and
+            each body's inertial accelerations gain the root's: for the mass centre at r_c with
+            relative velocity v_c, a0 + alpha0 x r_c + omega0 x (omega0 x r_c) + 2 omega0 x v_c
+            (a0 the classical acceleration of the root's origin); for the angular acceleration,
+            alpha0 + omega0 x w (w the relative angular velocity), and omega0 + w in the gyroscopic term.
     """
     B = model.bodies
     path, joint_parent, before = K.tree_paths(model.topology)
@@ -235,7 +243,16 @@ def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None):
     a0 = jnp.einsum("bk,bki->bi", pu, jnp.cross(dW[None], o[:, None] - C[None])
                     + jnp.cross(W[None], v[:, None] - dC[None]))
     ac0 = a0 + jnp.cross(alpha0, r) + jnp.cross(w, jnp.cross(w, r))
-    Nc = jnp.einsum("bij,bj->bi", Ic, alpha0) + jnp.cross(w, jnp.einsum("bij,bj->bi", Ic, w))
+    w_in = w
+    if base_v is not None:  # the root's motion: its frame is not inertial
+        om0, al0 = base_v[:3], base_a[:3]
+        acc0 = base_a[3:] + jnp.cross(om0, base_v[3:])  # classical acceleration of the root's origin
+        rc, vc = o + r, v + jnp.cross(w, r)  # mass centres and their velocities relative to the root
+        ac0 = (ac0 + acc0 + jnp.cross(al0, rc) + jnp.cross(om0, jnp.cross(om0, rc))
+               + 2.0 * jnp.cross(om0, vc))
+        alpha0 = alpha0 + al0 + jnp.cross(om0, w)
+        w_in = w + om0
+    Nc = jnp.einsum("bij,bj->bi", Ic, alpha0) + jnp.cross(w_in, jnp.einsum("bij,bj->bi", Ic, w_in))
     bias = jnp.einsum("bik,bi->k", Jw, Nc) + jnp.einsum("bik,bi->k", Jc, B.mass[:, None] * ac0)
     rhs = tau - bias
     if free is not None:

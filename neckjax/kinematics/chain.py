@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..core.spatial import axis_angle, safe_norm
+from ..core.spatial import axis_angle, safe_norm, skew
 from ..model.build import Model
 
 Q = Float[Array, " n_dof"]
@@ -200,8 +200,6 @@ def frames_and_axes(model: Model, q: Q):
 def rotations(axis, angle):
     """Rotation matrices of right-handed rotations by ``angle`` (rad) about unit ``axis``
     (Rodrigues), batched: ``axis`` (..., 3), ``angle`` (...) -> (..., 3, 3)."""
-    from ..core.spatial import skew
-
     Kx = skew(axis)
     s, c = jnp.sin(angle)[..., None, None], jnp.cos(angle)[..., None, None]
     return jnp.eye(3, dtype=Kx.dtype) + s * Kx + (1.0 - c) * (Kx @ Kx)

@@ -338,9 +338,9 @@ def stages(t, y: State, model, scenario: Scenario, options: Options):
     the state's rate and the stages it came from (for outputs that need them:
     :mod:`neckjax.analysis.head`).
 
-    Dynamics: Jacobian dynamics for a fixed torso; the ABA with the torso's acceleration for a
-    prescribed one; the floating-base ABA with the torso's own equation for a free one (the
-    kinematics are then in the torso's frame); the reduced equations ``(P^T M P) q̈ = P^T (tau - C)``
+    Dynamics: Jacobian dynamics for a fixed torso, and for a prescribed one with the torso's
+    velocity and acceleration; the floating-base ABA with the torso's own equation for a free one
+    (with a moving torso the kinematics are in its frame); the reduced equations ``(P^T M P) q̈ = P^T (tau - C)``
     for the coupled variant.
     """
     tree, P = tree_of(model)
@@ -363,7 +363,8 @@ def stages(t, y: State, model, scenario: Scenario, options: Options):
         qdd = dynamics.jacobian_dynamics(tree, kin.R, kin.o, kin.J, kin.axis, kin.center, u, tau, free=scenario.free)
     else:
         _, base_v, base_a = base_motion(scenario.torso, t)
-        qdd = dynamics.aba(tree, q, u, tau, free=scenario.free, base_v=base_v, base_a=base_a)
+        qdd = dynamics.jacobian_dynamics(tree, kin.R, kin.o, kin.J, kin.axis, kin.center, u, tau,
+                                         free=scenario.free, base_v=base_v, base_a=base_a)
     return State(q=y.u * scenario.free, u=qdd, fiber=forces.fiber_rate, torso=torso_rate), kin, forces, W
 
 
