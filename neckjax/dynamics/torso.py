@@ -18,8 +18,9 @@ A sled test's channels can be given as such (``build_torso_motion``): a sled pul
 radians) are refused.
 
 The dynamics run in the torso's frame: gravity and ground-frame loads are rotated into it, and
-the torso's spatial velocity and acceleration enter the articulated-body algorithm as those of
-its root (Featherstone's moving base), so the coordinates ``q`` stay relative to the torso.
+the torso's spatial velocity and acceleration enter the dynamics as those of its root
+(:func:`neckjax.dynamics.rigid_body.jacobian_dynamics` with ``base_v``, ``base_a``), so the
+coordinates ``q`` stay relative to the torso.
 """
 
 from __future__ import annotations
