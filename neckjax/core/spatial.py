@@ -19,9 +19,10 @@ def skew(v):
 
 
 def axis_angle(axis, angle):
-    """Rotation matrix of a right-handed rotation by ``angle`` (rad) about unit ``axis`` (Rodrigues)."""
+    """Rotation matrix of a right-handed rotation by ``angle`` (rad) about unit ``axis`` (Rodrigues);
+    batched: ``axis`` (..., 3), ``angle`` (...) -> (..., 3, 3)."""
     K = skew(axis)
-    s, c = jnp.sin(angle), jnp.cos(angle)
+    s, c = jnp.sin(angle)[..., None, None], jnp.cos(angle)[..., None, None]
     return jnp.eye(3, dtype=K.dtype) + s * K + (1.0 - c) * (K @ K)
 
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..core.spatial import axis_angle, safe_norm, skew
+from ..core.spatial import axis_angle, safe_norm
 from ..model.build import Model
 
 Q = Float[Array, " n_dof"]
@@ -171,7 +171,7 @@ def frames_and_axes(model: Model, q: Q):
     dt = J.axis.dtype
     dof = np.asarray(t.axis_dof, dtype=np.int32)  # (n_joints, 3), -1 = locked axis
     angle = J.slope * jnp.where(dof >= 0, q[np.maximum(dof, 0)], 0.0)
-    A = rotations(J.axis, angle)  # (n_joints, 3, 3, 3): each axis's rotation
+    A = axis_angle(J.axis, angle)  # (n_joints, 3, 3, 3): each axis's rotation
     # prefix products within a joint: the frame each axis is fixed in, relative to the joint frame
     P1 = A[:, 0]
     P2 = P1 @ A[:, 1]
@@ -195,14 +195,6 @@ def frames_and_axes(model: Model, q: Q):
     jj = np.asarray([jk[m][0] for m in order], dtype=np.int32)
     kk = np.asarray([jk[m][1] for m in order], dtype=np.int32)
     return jnp.stack(Rs), jnp.stack(ps), axes[jj, kk], cs[jj]
-
-
-def rotations(axis, angle):
-    """Rotation matrices of right-handed rotations by ``angle`` (rad) about unit ``axis``
-    (Rodrigues), batched: ``axis`` (..., 3), ``angle`` (...) -> (..., 3, 3)."""
-    Kx = skew(axis)
-    s, c = jnp.sin(angle)[..., None, None], jnp.cos(angle)[..., None, None]
-    return jnp.eye(3, dtype=Kx.dtype) + s * Kx + (1.0 - c) * (Kx @ Kx)
 
 
 def body_jacobians(topology, o, W, C):
