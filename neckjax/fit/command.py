@@ -63,10 +63,14 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--scenario", type=Path, default=None,
                    help="SCENARIO.json: the run(s) for a kinematics target; for the other kinds its model "
                         "options (log_base, smooth_ligaments) and scale")
-    s.add_argument("--target", type=Path, default=None, help="the data (README, 'Fitting': file formats)")
-    s.add_argument("--target-kind", choices=("material", "rate", "fsu", "kinematics"), default=None,
-                   help="default: kinematics with --scenario and a CSV with a 'time' column, rate with a "
-                        "'rate_mm_s' column, fsu with 'rotation_deg', material otherwise")
+    s.add_argument("--target", type=Path, nargs="+", default=None,
+                   help="the data (docs/fitting.md: file formats); nbdl: one or more volunteers' files or folders")
+    s.add_argument("--target-kind", choices=("material", "rate", "fsu", "kinematics", "nbdl"), default=None,
+                   help="default: nbdl with a 'head_y_rot_deg' column, kinematics with --scenario and a CSV with a "
+                        "'time' column, rate with a 'rate_mm_s' column, fsu with 'rotation_deg', material otherwise")
+    s.add_argument("--channels", default=None,
+                   help="nbdl: comma list of head channels to fit (head_y_rot_deg, head_x_disp_mm, head_z_disp_mm; "
+                        "default head_y_rot_deg)")
     s.add_argument("--fit", dest="keys", default=None, help="comma list of scale keys, e.g. m_rate,E_lin:AF")
     s.add_argument("--out", type=Path, default=None, help="output directory")
     s.add_argument("--resume", type=Path, default=None, help="continue the interrupted fit in this directory")
@@ -101,6 +105,8 @@ def _guess_kind(target: Path) -> str:
             head = []
         cols = next((ln for ln in head if ln.strip() and not ln.startswith("#")), "").split(",")
         cols = [c.strip() for c in cols]
+        if "head_y_rot_deg" in cols:
+            return "nbdl"
         if "rate_mm_s" in cols:
             return "rate"
         if "rotation_deg" in cols:
@@ -150,7 +156,7 @@ def run(args) -> int:
             raise CommandError(f"{out}: the checkpoint has no fingerprint of the parameter tables (an older "
                                "neckjax); start a new fit")
         problem = build_problem(a["kind"], a["target"], a["keys"], a["scenario"], a["params"],
-                                a["include_excluded"], log, a["ratio_column"])
+                                a["include_excluded"], log, a["ratio_column"], a.get("channels"))
         settings = FitSettings(**cfg["settings"])
         note, argv = a["note"], cfg["argv"]
         od.open_in_place()
@@ -163,20 +169,24 @@ def run(args) -> int:
             raise CommandError(f"{out}: holds a finished fit (fitted.json); choose another --out (or --force)")
         if od.resumable and not force and (out / CHECKPOINT).exists():
             raise CommandError(f"{out}: holds an unfinished fit; continue it with --resume {out} (or --force)")
-        kind = args.target_kind or _guess_kind(args.target)
+        kind = args.target_kind or _guess_kind(args.target[0])
+        if kind != "nbdl" and len(args.target) != 1:
+            raise CommandError(f"--target: a {kind} target is one file or directory")
+        channels = args.channels.split(",") if args.channels else None
         settings = FitSettings(optimizer=args.optimizer, steps=args.steps, starts=args.starts,
                                lower=args.bounds[0], upper=args.bounds[1], learning_rate=args.learning_rate,
                                stall_rtol=args.stall_rtol, stall_steps=args.stall_steps, seed=args.seed)
         keys = args.keys.split(",")
-        problem = build_problem(kind, args.target, keys, args.scenario, args.params, args.include_excluded, log,
-                                args.ratio_column)
+        target = [str(t) for t in args.target] if kind == "nbdl" else str(args.target[0])
+        problem = build_problem(kind, target, keys, args.scenario, args.params, args.include_excluded, log,
+                                args.ratio_column, channels)
         from . import targets as T
 
         note = args.note
-        fnote = T.file_note(Path(args.target))
+        fnote = T.file_note(Path(args.target[0]))
         if not note and "synthetic" in fnote.lower():
             note = fnote  # a synthetic target says so in every report made from it
-        cfg = {"args": {"kind": kind, "target": str(args.target), "keys": list(problem.keys),
+        cfg = {"args": {"kind": kind, "target": target, "keys": list(problem.keys), "channels": channels,
                         "scenario": str(args.scenario) if args.scenario else None,
                         "params": str(args.params) if args.params else None,
                         "include_excluded": args.include_excluded, "note": note,

@@ -86,7 +86,7 @@ def objective(problem: Problem, settings: FitSettings):
 
 
 def build_problem(kind: str, target_path, keys, scenario_path=None, params=None, include_excluded=False,
-                  log=print, ratio_column: str = "ratio") -> Problem:
+                  log=print, ratio_column: str = "ratio", channels=None) -> Problem:
     """Read and validate every input (before anything is written); returns the problem."""
     import numpy as np
 
@@ -103,15 +103,23 @@ def build_problem(kind: str, target_path, keys, scenario_path=None, params=None,
     if len(set(keys)) != len(keys):
         raise ValueError("--fit lists a key twice")
     model = load_model(params)
-    inputs = {"target": str(target_path)}
+    paths = [Path(p) for p in target_path] if isinstance(target_path, (list, tuple)) else [Path(target_path)]
+    if kind != "nbdl" and len(paths) != 1:
+        raise ValueError(f"a {kind} target is one file or directory, got {len(paths)}")
+    if kind != "nbdl":
+        target_path = paths[0]
+    inputs = {"target": str(paths[0])} if len(paths) == 1 else {f"target {i + 1}": str(p) for i, p in enumerate(paths)}
     specs = None
     if scenario_path is not None:
         specs, _ = read_scenarios(scenario_path)
         inputs["scenario"] = str(scenario_path)
     elif kind == "kinematics":
         raise ValueError("a kinematics target needs --scenario")
+    if kind == "nbdl" and specs is not None and len(specs) != 1:
+        raise ValueError(f"{scenario_path}: an nbdl target takes one scenario object (the fields every "
+                         "volunteer's run takes, as a calibration's scenario.json)")
     built = [build_scenario(model, s, f"{scenario_path}[{i}]" if len(specs) > 1 else str(scenario_path))
-             for i, s in enumerate(specs)] if specs else []
+             for i, s in enumerate(specs)] if specs and kind != "nbdl" else []
     options = built[0][1] if built else Options()
     if kind != "kinematics" and len(built) > 1:
         raise ValueError(f"{scenario_path}: a {kind} target takes one scenario (its model options and scale)")
@@ -136,9 +144,14 @@ def build_problem(kind: str, target_path, keys, scenario_path=None, params=None,
         T.check_keys(kind, keys, model, target)
         loss = lambda m: T.fsu_loss(m, target, smooth)  # noqa: E731
         describe = f"{len(target.moment)} functional-spinal-unit moments"
-    else:
+    elif kind == "kinematics":
         target, loss, dense = _kinematics_problem(model, specs, built, target_path, keys, scenario_path)
         describe = f"{len(target.runs)} run(s), {len(target.names)} coordinate(s), {target.times.shape[1]} samples each"
+    else:
+        target, loss, dense, base, options = _nbdl_problem(model, specs, paths, keys, scenario_path,
+                                                          channels)
+        describe = (f"{len(target.runs)} volunteer(s) ({', '.join(target.runs)}), {', '.join(target.channels)}, "
+                    f"{target.times.size} samples each")
     # an unusable problem fails here, before any output exists
     import jax
 
@@ -146,7 +159,7 @@ def build_problem(kind: str, target_path, keys, scenario_path=None, params=None,
     if not np.isfinite(val):
         raise ValueError(f"the loss at the start (all factors 1) is not finite ({val}): the scenario's run fails")
     extra = {"initial_loss": val}
-    if kind == "kinematics":
+    if kind in ("kinematics", "nbdl"):
         extra["simulate_runs"] = dense
     return Problem(kind, keys, base, loss, target, options, inputs, describe, extra)
 
@@ -207,6 +220,67 @@ def _kinematics_problem(model, specs, built, target_path, keys, scenario_path):
 
     plot_runs = jax.jit(lambda m: jax.vmap(lambda s: solve(m, s, options))(dense))
     return target, T.kinematics_loss_fn(target, simulate_runs, offset), lambda m: jax.device_get(plot_runs(m))
+
+
+def _nbdl_problem(model, specs, paths, keys, scenario_path, channels=None):
+    """Volunteers' sled tests (``validate nbdl``'s runs) fitted on head channels, in one batch."""
+    import jax
+    import numpy as np
+
+    from ..model.build import scale_mask, scale_model
+    from ..simulate.ode import solve, stack
+    from ..study.validate import CALIBRATION_KEYS, read_subject, run_specs
+    from . import targets as T
+
+    for k in keys:
+        scale_mask(model, k)
+    channels = tuple(channels or ("head_y_rot_deg",))
+    bad = [c for c in channels if c not in T.NBDL_FIT_CHANNELS]
+    if bad or not channels or len(set(channels)) != len(channels):
+        raise ValueError(f"nbdl channels must be distinct ones of {', '.join(T.NBDL_FIT_CHANNELS)}, got "
+                         f"{', '.join(channels)}")
+    base = dict(specs[0]) if specs else {}
+    extra = sorted(set(base) - CALIBRATION_KEYS)
+    if extra:
+        raise ValueError(f"{scenario_path}: field(s) {extra} are set by each volunteer's file; an nbdl scenario "
+                         f"takes {', '.join(sorted(CALIBRATION_KEYS))}")
+    files = []
+    for p in paths:
+        files += sorted(p.glob("*.csv")) if p.is_dir() else [p]
+    if not files:
+        raise ValueError(f"{', '.join(map(str, paths))}: no volunteer files (*.csv)")
+    subjects = [read_subject(f) for f in files]
+    n = {len(v) for v in subjects}
+    if len(n) != 1:
+        raise ValueError("the volunteers of one fit need files of the same number of samples")
+    built = run_specs(model, files, subjects, base)
+    opts = {b[1] for b in built}
+    if len(opts) != 1:
+        raise ValueError("the volunteers' runs need one set of model and solver options")
+    options = built[0][1]
+    scale = built[0][2]
+    stride = int(round(T.NBDL_FIT_DT / float(built[0][0].ts[1] - built[0][0].ts[0])))
+    t_ms = subjects[0]["time_ms"].to_numpy()
+    idx = np.arange(0, len(t_ms), stride)
+    times = (t_ms[idx] - t_ms[0]) * 1e-3
+    values = np.stack([v[list(channels)].to_numpy()[idx] for v in subjects])
+    target = T.NBDLTarget(times, values, channels, tuple(f.stem for f in files), ", ".join(map(str, paths)))
+    dense = stack([b[0] for b in built])
+    scen = stack([_with_output_times(b[0], b[0].ts[idx]) for b in built])
+
+    def simulate_runs(m):
+        return jax.vmap(lambda s: solve(m, s, options))(scen)
+
+    def channels_of(m, traj):
+        return jax.vmap(lambda s, ts, q: T.nbdl_channels(m, s, ts, q))(scen, traj.ts, traj.q)
+
+    @jax.jit
+    def plot_channels(m):
+        traj = jax.vmap(lambda s: solve(m, s, options))(dense)
+        return traj.ts, jax.vmap(lambda s, ts, q: T.nbdl_channels(m, s, ts, q))(dense, traj.ts, traj.q)
+
+    return (target, T.nbdl_loss_fn(target, simulate_runs, channels_of), lambda m: jax.device_get(plot_channels(m)),
+            scale_model(model, scale), options)
 
 
 def _with_output_times(scenario, ts):

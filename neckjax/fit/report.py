@@ -126,6 +126,8 @@ def _plot_fit(problem: Problem, fitted: dict, path, note: str):
         ax.set_xticks(x, [f"{u}\n{np.rad2deg(r):.0f}\u00b0" for u, r in zip(tg.units, tg.rotation)], fontsize=7)
         ax.set_ylabel("moment (N m)")
         ax.legend(fontsize=7)
+    elif problem.kind == "nbdl":
+        fig, ax = _plot_nbdl(problem, after)
     else:
         fig, ax = _plot_kinematics(problem, after)
     if note:
@@ -156,6 +158,34 @@ def _plot_kinematics(problem, after):
     return fig, axes
 
 
+def _plot_nbdl(problem, after):
+    from ..core.figures import subplots
+    import numpy as np
+
+    from . import targets as T
+
+    tg = problem.target
+    sims = problem.extra["simulate_runs"]
+    n = len(tg.runs)
+    fig, axes = subplots(len(tg.channels), n, figsize=(3.6 * n, 3.0 * len(tg.channels)), squeeze=False,
+                         sharex=True)
+    runs = [sims(m) for m in (problem.base, after)]
+    for i, ch in enumerate(tg.channels):
+        c = T.NBDL_FIT_CHANNELS.index(ch)
+        for r, name in enumerate(tg.runs):
+            ax = axes[i, r]
+            ax.plot(tg.times * 1e3, tg.values[r, :, i], color="0.5", lw=1.6, label="data")
+            for (ts, y), lab, col in zip(runs, ("factors 1", "fitted"), ("#e59866", "#2874a6")):
+                ax.plot(np.asarray(ts[r]) * 1e3, y[r, :, c], color=col, lw=0.9, ls="--" if lab == "factors 1" else "-",
+                        label=lab)
+            ax.set_title(f"{name}: {ch}", fontsize=9)
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (ms)")
+    axes[0, 0].legend(fontsize=7)
+    return fig, axes
+
+
 def at_bound(factor: float, settings: FitSettings, rel: float = 1e-3) -> bool:
     return abs(math.log(factor / settings.lower)) < rel or abs(math.log(settings.upper / factor)) < rel
 
@@ -177,7 +207,8 @@ def write_results(out: Path, problem: Problem, settings: FitSettings, fitted, lo
     lines = [f"# Fit: {problem.kind} target", ""]
     if note:
         lines += [f"**Note on the data:** {note}", ""]
-    lines += [f"- target: `{problem.inputs['target']}` ({problem.describe})"]
+    targets = [v for k, v in problem.inputs.items() if k.startswith("target")]
+    lines += [f"- target: {', '.join(f'`{t}`' for t in targets)} ({problem.describe})"]
     if "scenario" in problem.inputs:
         lines += [f"- scenario: `{problem.inputs['scenario']}`"]
     lines += [f"- keys: {', '.join(f'`{k}`' for k in problem.keys)}; bounds [{settings.lower:g}, {settings.upper:g}], "

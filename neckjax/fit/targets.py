@@ -19,6 +19,9 @@ Four kinds (README, "Fitting"):
   moment is eq. 10's, sum of tension x dl/dtheta.
 - ``kinematics``: a CSV with ``time`` (s) and coordinate columns (rad), like ``trajectory.csv``,
   for a scenario; fitted through full simulations.
+- ``nbdl``: volunteers' sled tests in the NBDL files' format (``validate nbdl``), each run driven
+  by its own T1 channels and fitted on head channels (default ``head_y_rot_deg``), all runs in
+  one batch.
 
 Every loss is dimensionless (residuals relative to the data's scale) so that keys of different
 units share one optimizer.
@@ -38,13 +41,14 @@ import pandas as pd
 from ..forces.ligament import QUASI_STATIC_RATE, force_length, force_velocity
 from ..model.build import Model
 
-TARGET_KINDS = ("material", "rate", "fsu", "kinematics")
+TARGET_KINDS = ("material", "rate", "fsu", "kinematics", "nbdl")
 LIGAMENT_KEYS = ("E_toe", "E_lin", "toe_strain", "rest_length", "area", "m_rate")
 # keys each kind can move (others have no effect on its loss)
 KIND_KEYS = {"material": ("E_toe", "E_lin", "toe_strain", "rest_length", "area"),
              "rate": ("m_rate",),
              "fsu": ("E_toe", "E_lin", "toe_strain", "rest_length", "area"),
-             "kinematics": None}  # any key
+             "kinematics": None,  # any key
+             "nbdl": None}
 MATTUCCI_GROUPS = ("ALL", "PLL", "LF", "CL", "ISL")
 FSU_MOMENT_FLOOR = 0.1  # N m: residual scale for near-zero target moments
 
@@ -467,6 +471,62 @@ def kinematics_loss_fn(target: KinematicsTarget, simulate_runs, offset: int = 1)
     return loss
 
 
+# --- nbdl: head channels of volunteers' sled tests ------------------------------------------------
+
+NBDL_FIT_CHANNELS = ("head_y_rot_deg", "head_x_disp_mm", "head_z_disp_mm")  # functions of the pose alone
+NBDL_FIT_DT = 2e-3  # s: the data's 0.5 ms samples, every fourth
+
+
+@dataclasses.dataclass(frozen=True)
+class NBDLTarget:
+    times: np.ndarray  # (n_t,) s from each run's start
+    values: np.ndarray  # (n_runs, n_t, n_channels), the files' units
+    channels: tuple[str, ...]
+    runs: tuple[str, ...]  # file stems
+    source: str
+
+
+def nbdl_channels(model: Model, scenario, ts, q):
+    """The pose channels of ``NBDL_FIT_CHANNELS`` (n_t, 3) of one run, in the NBDL files' units and
+    conventions (as ``neckjax.study.validate.nbdl_head_table``)."""
+    from ..analysis.head import skull_pose
+    from ..dynamics.torso import angles, sled_translation
+    from ..kinematics.chain import forward_kinematics
+
+    s = model.topology.body_names.index("skull")
+    R0 = forward_kinematics(model, jnp.zeros_like(q[0]))[0][s]
+
+    def one(t, qk):
+        R, c = skull_pose(model, scenario, t, qk)
+        if scenario.torso is not None:
+            c = c - sled_translation(scenario.torso, t)[0]
+        return -jnp.degrees(angles(R @ R0.T)[0]), c
+
+    rot, c = jax.vmap(one)(ts, q)
+    d = (c - c[0]) * 1e3
+    return jnp.stack([rot, d[:, 0], d[:, 1]], 1)
+
+
+def nbdl_loss_fn(target: NBDLTarget, simulate_runs, channels_of):
+    """Mean over runs, samples and channels of the squared error, each channel over its data's RMS.
+
+    ``simulate_runs(model) -> Trajectory`` at ``target.times`` (batched over the runs);
+    ``channels_of(model, trajectory) -> (n_runs, n_t, 3)`` the ``NBDL_FIT_CHANNELS``. A failed run
+    makes the loss +inf.
+    """
+    pick = np.array([NBDL_FIT_CHANNELS.index(c) for c in target.channels])
+    scale = np.sqrt(np.mean(target.values ** 2, axis=(0, 1)))
+    scale = np.where(scale > 0, scale, 1.0)
+
+    def loss(model):
+        traj = simulate_runs(model)
+        y = channels_of(model, traj)[:, :, pick]
+        val = jnp.mean(((y - target.values) / scale) ** 2)
+        return jnp.where(jnp.all(traj.result == 0), val, jnp.inf)
+
+    return loss
+
+
 def check_keys(kind: str, keys, model: Model, target=None) -> None:
     """Reject keys that cannot move the target's loss (one-line errors)."""
     from ..model.build import scale_mask
@@ -487,4 +547,5 @@ def check_keys(kind: str, keys, model: Model, target=None) -> None:
 
 __all__ = ["TARGET_KINDS", "QUASI_STATIC_RATE", "read_material_target", "material_loss", "material_forces",
            "read_rate_target", "rate_loss", "rate_ratios", "read_fsu_target", "fsu_loss", "fsu_moments",
-           "KinematicsTarget", "read_kinematics_table", "kinematics_loss_fn", "check_keys", "file_note"]
+           "KinematicsTarget", "read_kinematics_table", "kinematics_loss_fn", "NBDLTarget", "nbdl_channels",
+           "nbdl_loss_fn", "NBDL_FIT_CHANNELS", "check_keys", "file_note"]

@@ -83,6 +83,9 @@ class Muscles(eqx.Module):
     tendon_slack_length: Float[Array, " n_muscles"]  # m
     pennation_angle_at_optimal: Float[Array, " n_muscles"]  # rad
     points: Float[Array, "n_points 3"]  # m, in the frame of ``Topology.point_body``
+    # factors on the scenario's activations (scale keys ``activation``, ``reflex``); 1 as built
+    activation_factor: Float[Array, " n_muscles"]  # on the baseline activation
+    reflex_factor: Float[Array, " n_muscles"]  # on the reflex activation (scenario ``reflex``)
 
     def __check_init__(self):
         if _concrete(self.max_isometric_force):
@@ -301,7 +304,8 @@ def build_model(tables: dict, locked: tuple[str, ...] = LOCKED_20DOF, dtype=None
                       optimal_fiber_length=f(mus["optimal_fiber_length_m"].values),
                       tendon_slack_length=f(mus["tendon_slack_length_m"].values),
                       pennation_angle_at_optimal=f(mus["pennation_angle_at_optimal_rad"].values),
-                      points=f(points))
+                      points=f(points), activation_factor=f(np.ones(len(mus))),
+                      reflex_factor=f(np.ones(len(mus))))
 
     lig = tables["ligaments"]
     bad_groups = sorted(set(lig["group"]) - set(LIGAMENT_GROUPS))
@@ -362,6 +366,8 @@ SCALE_PARAMETERS = {
     "F0": ("muscles", "max_isometric_force", "muscle"),
     "l_opt": ("muscles", "optimal_fiber_length", "muscle"),
     "l_ts": ("muscles", "tendon_slack_length", "muscle"),
+    "activation": ("muscles", "activation_factor", "muscle"),
+    "reflex": ("muscles", "reflex_factor", "muscle"),
     "bushing_k": ("bushings", "stiffness", "bushing"),
     "bushing_d": ("bushings", "damping", "bushing"),
 }

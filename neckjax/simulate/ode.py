@@ -123,7 +123,7 @@ class Scenario(eqx.Module):
 
     q0: Float[Array, " n_dof"]  # rad
     u0: Float[Array, " n_dof"]  # rad/s
-    activation: Float[Array, " n_muscles"]  # 1, constant in time
+    activation: Float[Array, " n_muscles"]  # 1, the baseline (constant without a reflex)
     fiber_damping: Float[Array, ""]  # 1
     load_t: Float[Array, " n_samples"]  # s, non-decreasing
     load_force: Float[Array, "n_samples 3"]  # N
@@ -132,6 +132,11 @@ class Scenario(eqx.Module):
     ts: Float[Array, " n_out"]  # output times, s (ts[0] = start)
     torso: TorsoMotion | None = None  # prescribed torso motion (neckjax.dynamics.torso); None: fixed torso
     torso_state0: Float[Array, "13"] | None = None  # free torso (Options.free_torso): initial state
+    # reflex (scenario "reflex"; None: none): activation moves from the baseline towards
+    # reflex_activation from reflex_onset on, as 1 - exp(-(t - onset) / rise)
+    reflex_activation: Float[Array, " n_muscles"] | None = None  # 1
+    reflex_onset: Float[Array, ""] | None = None  # s
+    reflex_rise: Float[Array, ""] | None = None  # s
 
 
 class Trajectory(eqx.Module):
@@ -256,6 +261,19 @@ class ElementForces(eqx.Module):
     fiber_rate: Array  # (n_fiber,) d fT / dt of compliant tendons (empty otherwise)
 
 
+def muscle_activation(model: Model, scenario: Scenario, t):
+    """Every muscle's activation at time ``t``: the baseline times the model's ``activation``
+    factor; with a reflex, from its onset on, a first-order rise towards the reflex level (times
+    the ``reflex`` factor) with time constant ``reflex_rise``. At most 1."""
+    M = model.muscles
+    a = scenario.activation * M.activation_factor
+    if scenario.reflex_activation is not None:
+        a1 = scenario.reflex_activation * M.reflex_factor
+        s = jnp.maximum(t - scenario.reflex_onset, 0.0)
+        a = a + (a1 - a) * -jnp.expm1(-s / scenario.reflex_rise)
+    return jnp.minimum(a, 1.0)
+
+
 def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: ElementKinematics,
                    fiber, base_R=None) -> ElementForces:
     """Forces stage: every force law at the element kinematics ``kin``.
@@ -269,7 +287,7 @@ def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: E
     if options.muscles != "none":
         common = (M.max_isometric_force, M.optimal_fiber_length, M.tendon_slack_length,
                   M.pennation_angle_at_optimal, MAX_CONTRACTION_VELOCITY, kin.muscle_length,
-                  kin.muscle_speed, scenario.activation)
+                  kin.muscle_speed, muscle_activation(model, scenario, t))
         if options.muscles == "rigid":
             mf = muscle_law.rigid_tendon_force(*common, fiber_damping=scenario.fiber_damping)
         else:
@@ -393,7 +411,7 @@ def initial_state(model, options: Options, scenario: Scenario) -> State:
     lMT, vMT = K.muscle_lengths_and_speeds(tree, *((q0, u0) if P is None else (P @ q0, P @ u0)))
     eq = muscle_law.compliant_tendon_equilibrium(
         M.optimal_fiber_length, M.tendon_slack_length, M.pennation_angle_at_optimal, MAX_CONTRACTION_VELOCITY,
-        lMT, vMT, scenario.activation, fiber_damping=scenario.fiber_damping)
+        lMT, vMT, muscle_activation(model, scenario, scenario.ts[0]), fiber_damping=scenario.fiber_damping)
     return State(q=q0, u=u0, fiber=eq.fT, torso=x0)
 
 

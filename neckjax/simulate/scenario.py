@@ -58,6 +58,37 @@ def solver_options(solver, where: str) -> dict:
     return out
 
 
+def activation_levels(topology, act: dict, base, where: str):
+    """Activations (n_muscles,) of an ``activation`` object over ``base``: "default", then group
+    names, then muscle names (the most specific wins)."""
+    a = np.array(base, float)
+    if "default" in act:
+        a[:] = act["default"]
+    for key in sorted(act, key=lambda k: k in topology.muscle_names):
+        if key == "default":
+            continue
+        if key in topology.muscle_names:
+            a[topology.muscle_names.index(key)] = act[key]
+        elif key in topology.muscle_groups:
+            a[[g == key for g in topology.muscle_groups]] = act[key]
+        else:
+            raise ValueError(f"{where}: unknown muscle or muscle group {key!r}")
+    return a
+
+
+def reflex_trigger(torso, trigger_g: float, where: str) -> float:
+    """The first knot time (s) at which the torso point's inertial acceleration reaches
+    ``trigger_g`` g (the translation channels, which include a sled pulse)."""
+    from ..core.units import GRAVITY as G0
+
+    acc = np.asarray(torso.a[:, :3])
+    hit = np.linalg.norm(acc, axis=1) >= trigger_g * G0
+    if not hit.any():
+        raise ValueError(f"{where}: reflex: the torso's acceleration never reaches trigger_g = {trigger_g:g} g "
+                         f"(peak {np.linalg.norm(acc, axis=1).max() / G0:.3g} g)")
+    return float(np.asarray(torso.t)[np.argmax(hit)])
+
+
 def build_scenario(model, spec: dict, where: str = "scenario"):
     """Validate a scenario dict (docs/formats.md; :class:`neckjax.simulate.schemas.Scenario`) against
     ``model``.
@@ -79,23 +110,18 @@ def build_scenario(model, spec: dict, where: str = "scenario"):
     t = model.topology
     m = s.model
 
-    # activation: "default", then group names, then muscle names (most specific wins)
-    act = s.activation
     # default: the .osim's minimum activation (0.01)
-    a = np.full(len(t.muscle_names), act.get("default", 0.01))
-    for key in sorted(act, key=lambda k: (k != "default", k in t.muscle_names)):
-        if key == "default":
-            continue
-        v = act[key]
-        if key in t.muscle_names:
-            a[t.muscle_names.index(key)] = v
-        elif key in t.muscle_groups:
-            a[[g == key for g in t.muscle_groups]] = v
-        else:
-            raise ValueError(f"{where}: activation: unknown muscle or muscle group {key!r}")
+    a = activation_levels(t, s.activation, np.full(len(t.muscle_names), 0.01), f"{where}: activation")
     if m.muscles == "compliant" and np.any(a <= 0):
         raise ValueError(f"{where}: compliant tendons need every activation > 0 (the explicit tendon "
                          "dynamics divide by it)")
+    reflex = None
+    if s.reflex is not None:
+        a1 = activation_levels(t, s.reflex.activation, a, f"{where}: reflex.activation")
+        if m.muscles == "compliant" and np.any(a1 <= 0):
+            raise ValueError(f"{where}: compliant tendons need every reflex activation > 0")
+        trigger = 0.0 if s.torso is None else None  # the torso's: below, once it is built
+        reflex = (a1, trigger, s.reflex)
 
     if m.torso == "free" and s.torso is not None:
         raise ValueError(f"{where}: a prescribed torso motion (\"torso\") needs model.torso \"fixed\", not \"free\"")
@@ -163,7 +189,13 @@ def build_scenario(model, spec: dict, where: str = "scenario"):
         if abs(x0[4]) >= np.pi / 2:
             raise ValueError(f"{where}: initial.gndroll must lie within (-90, 90) deg")
         torso_state0 = f(free_initial_state(f(x0), f(v0)))
-    scenario = Scenario(q0=f(q0), u0=f(u0), activation=f(a), fiber_damping=f(m.fiber_damping), load_t=f(lt),
+    rx = {}
+    if reflex is not None:
+        a1, trigger, r = reflex
+        if trigger is None:
+            trigger = reflex_trigger(torso, r.trigger_g, where)
+        rx = dict(reflex_activation=f(a1), reflex_onset=f(trigger + r.latency), reflex_rise=f(r.rise))
+    scenario = Scenario(**rx, q0=f(q0), u0=f(u0), activation=f(a), fiber_damping=f(m.fiber_damping), load_t=f(lt),
                         load_force=f(lf), load_point=f(p), free=f(free), ts=f(ts), torso=torso,
                         torso_state0=torso_state0)
     return scenario, options, {k: float(v) for k, v in s.scale.items()}

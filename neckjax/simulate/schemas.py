@@ -71,6 +71,20 @@ SolverSpec = either("a solver name or an object {name, rtol, atol, max_steps, pc
                     str=SolverName, dict=Solver)
 
 
+class Reflex(Schema):
+    """A reflex: from ``latency`` after its trigger, each muscle's activation rises from the baseline
+    towards its reflex level as 1 - exp(-(t - onset) / rise)."""
+
+    activation: dict[str, Fraction] = Field(description="Reflex activation (0 to 1) per muscle, keyed as "
+                                            "\"activation\" (\"default\", a group or a muscle name); "
+                                            "muscles not named keep their baseline.")
+    latency: NonNegative = Field(description="Delay (s) from the trigger to the onset of the rise.")
+    rise: Positive = Field(0.02, description="Time constant (s) of the rise.")
+    trigger_g: Positive = Field(1.0, description="The trigger: the first time the prescribed torso's "
+                                "acceleration (at its point, inertial) reaches this many g. Without a "
+                                "\"torso\" the trigger is the start of the run.")
+
+
 class Scenario(TopLevel):
     """One run of `neckjax simulate`: model options, constant activations, initial state, an external load,
     scale factors and the simulated window."""
@@ -82,6 +96,8 @@ class Scenario(TopLevel):
     activation: dict[str, Fraction] = Field({}, description="Constant activation (0 to 1) per muscle: keys are "
                                             "\"default\", a muscle group or a muscle name; the most specific wins. "
                                             "The default is 0.01, the .osim's minimum activation.")
+    reflex: Reflex = Field(None, description="A reflex activation after a trigger (none by default: "
+                           "activation is constant).")
     initial: dict[str, float] = Field({}, description="Initial coordinates (rad; m for a free torso's "
                                       "translations) and <coordinate>_speed; missing ones are 0.")
     locked: StrList = Field([], description="Coordinates held at their initial value (planar runs).")

@@ -31,7 +31,7 @@ SCORE_DT = 1e-4  # s: ISO/TS 18571 (and the package) take curves sampled at 10 k
 # pairs (acceleration column, factor to SI; value column, factor to SI) that must agree as
 # acceleration = d^2 value / dt^2 (the data's own conventions): the unit check
 CONSISTENCY = (("t1_z_acc_g", G0, "t1_z_disp_mm", 1e-3), ("head_y_rot_acc_rad_s2", 1.0, "head_y_rot_deg", np.pi / 180))
-CALIBRATION_KEYS = {"model", "activation", "scale", "initial", "locked", "solver"}
+CALIBRATION_KEYS = {"model", "activation", "reflex", "scale", "initial", "locked", "solver"}
 
 
 def _second_derivative(t, x):
@@ -201,6 +201,22 @@ def read_calibration(path) -> dict:
     return data
 
 
+def run_specs(model, paths, subjects, base: dict, cutoff_hz: float = T1_FILTER_HZ):
+    """Each volunteer's run: ``base`` (a calibration's fields) with the volunteer's window and T1
+    drive (at the T1-C7 joint centre). Returns ``[(scenario, options, scale)]``."""
+    from ..simulate.scenario import build_scenario
+
+    point = np.asarray(model.joints.parent_p[0], float)  # the T1-C7 joint centre, torso frame
+    built = []
+    for p, vals in zip(paths, subjects):
+        t = vals["time_ms"].to_numpy()
+        span = round((t[-1] - t[0]) * 1e-3, 10)
+        spec = dict(base, name=Path(p).stem, t_end=span, output_dt=OUTPUT_DT_MS * 1e-3,
+                    torso=torso_spec(vals, point, cutoff_hz))
+        built.append(build_scenario(model, spec, str(p)))
+    return built
+
+
 def run_nbdl(model, paths, base: dict | None = None, log=print, cutoff_hz: float = T1_FILTER_HZ):
     """Run every volunteer; returns [(stem, data, model head table, model_head, injury)]."""
     import jax
@@ -208,21 +224,14 @@ def run_nbdl(model, paths, base: dict | None = None, log=print, cutoff_hz: float
     from ..analysis.head import head_samples, head_table, injury_table
     from ..model.build import scale_model
     from ..simulate.ode import simulate_batch, stack
-    from ..simulate.scenario import build_scenario
 
     base = dict(base or {})
     stems = [Path(p).stem for p in paths]
     if len(set(stems)) != len(stems):
         raise ValueError("the subjects' file names (stems) must be unique: each names its output folder")
     subjects = [read_subject(p) for p in paths]
-    point = np.asarray(model.joints.parent_p[0], float)  # the T1-C7 joint centre, torso frame
-    built = []
-    for p, vals in zip(paths, subjects):
-        t = vals["time_ms"].to_numpy()
-        span = round((t[-1] - t[0]) * 1e-3, 10)
-        spec = dict(base, name=Path(p).stem, t_end=span, output_dt=OUTPUT_DT_MS * 1e-3, torso=torso_spec(vals, point, cutoff_hz))
-        sc, opt, scale = build_scenario(model, spec, str(p))
-        built.append((sc, opt, scale_model(model, scale)))
+    built = [(sc, opt, scale_model(model, scale)) for sc, opt, scale in run_specs(model, paths, subjects, base,
+                                                                                  cutoff_hz)]
     groups = {}
     for k, (sc, opt, _) in enumerate(built):
         groups.setdefault((opt, jax.tree.map(lambda x: x.shape, sc)), []).append(k)
