@@ -18,6 +18,7 @@ nav:
   - The study: study.md
   - Planar runs: planar-runs.md
   - Study next to the paper: study-comparison.md
+  - Study with the NBDL calibration: study-calibrated.md
   - Fitting: fitting.md
   - Sensitivity: sensitivity.md
   - Head kinematics and injury metrics: head-kinematics.md

@@ -124,10 +124,10 @@ def kinematics_section(pk: pd.DataFrame) -> list[str]:
     return lines
 
 
-def findings_section(shares: dict, fitted: dict | None) -> list[str]:
+def findings_section(shares: dict, fitted: dict | None, label: str = "fitted m_rate") -> list[str]:
     head = "| condition, phase | paper | neckjax: active / passive / ligament / gravity (%) | agrees |"
     if fitted:
-        head = head[:-1] + " fitted m_rate: active / passive / ligament / gravity (%) | agrees |"
+        head += f" {label}: active / passive / ligament / gravity (%) | agrees |"
     lines = ["## Impulse shares against the paper's findings", "",
              "Mean (sd) over the subjects of the normalised angular impulse (% of the run's external impulse; "
              "- = resisting the impact), planar runs, moment arms about the T1-C7 joint centre.", "", head,
@@ -154,6 +154,9 @@ def main():
     p.add_argument("--fitted", type=Path, default=None, help="a fit's fitted.json (the rate-law comparison)")
     p.add_argument("--study", type=Path, default=None, help="outputs of an earlier study (instead of running it)")
     p.add_argument("--study-fitted", type=Path, default=None, help="outputs of an earlier study with the fitted m_rate")
+    p.add_argument("--label", default="fitted m_rate",
+                   help="what the second study is (e.g. 'NBDL calibration' for a study --calibration's outputs)")
+    p.add_argument("--title", default="The study against the paper and the literature")
     a = p.parse_args()
     cohort = read_cohort(a.cohort or default_cohort_dir())
     a.out.mkdir(parents=True, exist_ok=True)
@@ -173,10 +176,10 @@ def main():
     shares = share_means(_read(studies["tables"], "impulses.csv"))
     fitted = share_means(_read(studies["fitted"], "impulses.csv")) if "fitted" in studies else None
     synthetic = "**SYNTHETIC cohort**: generated subjects and loads, not measured. " if cohort.synthetic else ""
-    lines = ["# The study against the paper and the literature", "", synthetic +
+    lines = [f"# {a.title}", "", synthetic +
              f"Cohort: {cohort.metadata.get('name')} ({len(cohort.subjects)} subjects), 60 planar runs, rigid "
-             "tendons, natural-log rate law" + ("; with the fitted m_rate alongside." if fitted else "."), ""]
-    lines += kinematics_section(pk) + findings_section(shares, fitted)
+             "tendons, natural-log rate law" + (f"; with the {a.label} alongside." if fitted else "."), ""]
+    lines += kinematics_section(pk) + findings_section(shares, fitted, a.label)
     (a.out / "comparison.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -92,6 +92,7 @@ def test_nbdl_channels_equal_validate_head_table(model, short_subject):
         np.testing.assert_allclose(y[:, k], ref, rtol=0, atol=1e-10 * np.abs(ref).max())
 
 
+@pytest.mark.slow  # about 110 s on two cores: the replay gradient's compilation and five tight solves
 def test_nbdl_loss_gradient_equals_central_differences(tmp_path):
     """The fitter's gradient of the nbdl loss (three head channels, the reflex on) against fourth-order
     central differences along one direction that moves both keys, within 1e-5 relative: the first
@@ -115,3 +116,16 @@ def test_nbdl_loss_gradient_equals_central_differences(tmp_path):
     v = np.array([0.6, -0.8])
     fd = fourth_order_difference(jax.jit(lambda s: f(z0 + s[0] * v)), np.zeros(1), 2e-4)[0]
     np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
+
+
+def test_study_takes_a_calibrations_scale_and_refuses_its_model_options(tmp_path):
+    from neckjax.cli.commands import calibration_scale
+    from neckjax.core.errors import CommandError
+
+    (tmp_path / "scenario.json").write_text(json.dumps({"reflex": REFLEX, "scale": {"E_lin": 2.0, "m_rate": 0.5}}))
+    said = []
+    assert calibration_scale(tmp_path, said.append) == {"E_lin": 2.0, "m_rate": 0.5}
+    assert len(said) == 1 and "reflex do not" in said[0]
+    (tmp_path / "scenario.json").write_text(json.dumps({"model": {"bushings": True}}))
+    with pytest.raises(CommandError, match="the calibration sets bushings"):
+        calibration_scale(tmp_path, said.append)

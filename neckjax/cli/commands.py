@@ -194,6 +194,23 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def calibration_scale(path, log) -> dict:
+    """``study --calibration DIR``: the calibration's ``scale`` (its tissue factors). The study sets
+    its own activations, so the calibration's ``activation`` and ``reflex`` do not apply; model
+    options other than the study's are refused."""
+    from ..study.validate import read_calibration
+
+    cal = read_calibration(path)
+    opts = {k: v for k, v in cal.get("model", {}).items() if k not in ("muscles", "log_base")}
+    if opts:
+        raise CommandError(f"{path}: the study runs its own model options; the calibration sets "
+                           f"{', '.join(sorted(opts))}")
+    skipped = [k for k in ("activation", "reflex", "initial", "locked", "solver") if k in cal]
+    if skipped:
+        log(f"calibration {path}: its scale applies; its {', '.join(skipped)} do not (the study sets its own)")
+    return dict(cal.get("scale", {}))
+
+
 def _cmd_study(args) -> int:
     enable_x64(args.precision)
     import time
@@ -211,9 +228,11 @@ def _cmd_study(args) -> int:
     if cohort.metadata.get("synthetic"):
         log(f"cohort {cohort.metadata.get('name')!r} is SYNTHETIC (generated, not measured); reports say so")
     model = load_model(args.params)
-    if args.scale:
-        from ..model.build import scale_model
+    from ..model.build import scale_model
 
+    if args.calibration:
+        model = scale_model(model, calibration_scale(args.calibration, log))
+    if args.scale:  # on top of the calibration's
         model = scale_model(model, parse_scale(args.scale))
     opts = Options(muscles=args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e)
     try:
@@ -289,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log-base", choices=("e", "10"), default="e", help="base of the ligament rate law's log")
     s.add_argument("--strength-reference", choices=("paper", "model"), default="paper",
                    help="scale muscle strength against the paper's baseline (69.3 N, 28.6 N) or this model's")
+    s.add_argument("--calibration", type=Path, default=None,
+                   help="a calibration folder (validate nbdl's, e.g. fits/nbdl-15g-frontal): its scale factors "
+                        "apply to the base model; --scale multiplies on top")
     s.add_argument("--scale", default=None, help='factors on the base model before the subjects are made, as the '
                                                  'scenario "scale": JSON (e.g. \'{"m_rate": 0.07}\') or a file '
                                                  '(a fit\'s fitted.json)')
