@@ -10,8 +10,11 @@ and through the dense-output interpolation of the outputs that fall in it.
 This is the exact derivative of the discrete forward solution, the same one the checkpointed
 adjoint computes: diffrax's PID controller stops gradients through the step sizes, so the step
 times are constants of the solution, rejected trials leave the state unchanged, and what remains
-is the chain of accepted steps. A first-same-as-last stage (Tsit5, Dopri5) is recomputed at the
-recorded state as a forward evaluation; its cotangent is handed to the step that produced it.
+is the chain of accepted steps. Each step is replayed as a ``lax.scan`` over the stages of the
+solver's Butcher tableau (:func:`erk_step`), so its pullback holds one vector field and one
+vector-field transpose, with the stages' residuals kept by the scan. The first stage is evaluated
+at the recorded state in every step; for a first-same-as-last tableau (Tsit5, Dopri5, Bosh3) that
+is the previous step's last stage, f(t_n, y_n), so the derivative is the same.
 
     ts, ys, result, stats = replay_solve((model, scenario), solve=..., vector_field=..., initial=...,
                                      solver=..., args_extra=options)
@@ -40,8 +43,57 @@ def _add(a, b):
     return jax.tree.map(lambda x, y: x + y, a, b)
 
 
-def _fsal(solver) -> bool:
-    return bool(solver.tableau.fsal)
+def _stage_matrices(tableau):
+    import numpy as np
+
+    s = tableau.num_stages
+    a = np.zeros((s, s))
+    for i, row in enumerate(tableau.a_lower):
+        a[i + 1, :i + 1] = row
+    return jnp.asarray(a), jnp.asarray(np.concatenate([[0.0], tableau.c])), jnp.asarray(tableau.b_sol)
+
+
+def _stage_state(a_i, y0, k):
+    return jax.tree.map(lambda y, kk: y + jnp.tensordot(a_i, kk, axes=1), y0, k)
+
+
+def erk_stages(tableau, f, t0, t1, y0):
+    """The stages of one explicit Runge-Kutta step of ``tableau`` (a ``diffrax.ButcherTableau``):
+    ``k[i] = h f(t0 + c_i h, Y_i)`` stacked along a leading stage axis, ``h = t1 - t0``, as diffrax's
+    dense information holds them. A loop over the stages: one vector field in the program."""
+    a, c, _ = _stage_matrices(tableau)
+    h = t1 - t0
+
+    def stage(i, k):
+        k_i = f(t0 + c[i] * h, _stage_state(a[i], y0, k))
+        return jax.tree.map(lambda kk, v: kk.at[i].set(h * v), k, k_i)
+
+    k0 = jax.tree.map(lambda y: jnp.zeros((tableau.num_stages,) + y.shape, y.dtype), y0)
+    return jax.lax.fori_loop(0, tableau.num_stages, stage, k0)
+
+
+def erk_step_vjp(tableau, f_vjp, t0, t1, y0, k, y1_bar, k_bar, p_zero):
+    """Pull ``(y1_bar, k_bar)`` back through the step ``y1 = y0 + sum_i b_i k_i`` of
+    :func:`erk_stages` (``k``: its stages). ``f_vjp(t, y, v) -> (y_bar, p_bar)`` is the vector
+    field's pullback at (t, y), ``p`` its parameters (``p_zero``: zeros of their shape). Returns ``(y0_bar, p_bar)``. The stages are
+    visited last to first: each stage's cotangent collects ``h b_i y1_bar``, its own ``k_bar`` and
+    ``h a_ji Y_j_bar`` from the later stages j; one vector-field pullback per stage."""
+    a, c, b = _stage_matrices(tableau)
+    h = t1 - t0
+    s = tableau.num_stages
+
+    def stage(j, carry):
+        i = s - 1 - j
+        yy_bar, p_bar = carry  # yy_bar: the stage states' cotangents, (s, ...) per leaf
+        kbar_i = jax.tree.map(lambda kb, y1b, ysb: kb[i] + b[i] * y1b + jnp.tensordot(a[:, i], ysb, axes=1),
+                              k_bar, y1_bar, yy_bar)
+        g_y, g_p = f_vjp(t0 + c[i] * h, _stage_state(a[i], y0, k), jax.tree.map(lambda v: h * v, kbar_i))
+        yy_bar = jax.tree.map(lambda ysb, g: ysb.at[i].set(g), yy_bar, g_y)
+        return yy_bar, _add(p_bar, g_p)
+
+    yy0 = jax.tree.map(jnp.zeros_like, k)
+    yy_bar, p_bar = jax.lax.fori_loop(0, s, stage, (yy0, p_zero))
+    return jax.tree.map(lambda y1b, ysb: y1b + ysb.sum(0), y1_bar, yy_bar), p_bar
 
 
 @eqx.filter_custom_vjp
@@ -73,8 +125,8 @@ def _bwd(residuals, grad_obj, perturbed, vjp_arg, *, solve, vector_field, initia
     y_like = jax.tree.map(lambda a: a[0], step_y)
     ys_like = jax.tree.map(lambda a: jnp.zeros(ts.shape + a.shape, a.dtype), y_like)
     ys_bar = _zeros_for_none(grad_obj[1], ys_like)
-    term = diffrax.ODETerm(vector_field)
-    fsal = _fsal(solver)
+
+    zero_d = jax.tree.map(jnp.zeros_like, diff)
 
     def full_args(d):
         m, s = eqx.combine(d, nondiff)
@@ -83,10 +135,10 @@ def _bwd(residuals, grad_obj, perturbed, vjp_arg, *, solve, vector_field, initia
     def f(d, t, y):
         return vector_field(t, y, full_args(d))
 
-    def step(d, t0, t1, y0, k1):
-        state = (False, k1) if fsal else None
-        y1, _, dense, new_state, _ = solver.step(term, t0, t1, y0, full_args(d), state, False)
-        return y1, (new_state[1] if fsal else None), dense
+    def f_vjp(t, y, v):
+        _, pull = jax.vjp(lambda d, yy: f(d, t, yy), diff, y)
+        g_d, g_y = pull(v)
+        return g_y, g_d
 
     def outputs_bar(t0, t1, dense, lo, hi):
         """Cotangent of the step's dense information from the outputs ts[lo:hi] it interpolates."""
@@ -103,26 +155,21 @@ def _bwd(residuals, grad_obj, perturbed, vjp_arg, *, solve, vector_field, initia
         return jax.lax.while_loop(lambda c: c[0] < hi, body, (lo, zero))[1]
 
     def body(c):
-        n, y_bar, k_bar, d_bar = c
+        n, y_bar, d_bar = c
         t0, t1 = step_t[n], step_t[n + 1]
         y0 = jax.tree.map(lambda a: a[n], step_y)
-        k1 = f(diff, t0, y0) if fsal else None
-        (y1, k_last, dense), pull = jax.vjp(lambda d, y, k: step(d, t0, t1, y, k), diff, y0, k1)
+        k = erk_stages(solver.tableau, lambda t, y: f(diff, t, y), t0, t1, y0)
+        y1 = jax.tree.map(lambda y, kk: y + jnp.tensordot(jnp.asarray(solver.tableau.b_sol), kk, axes=1), y0, k)
+        dense = dict(y0=y0, y1=y1, k=k)
         lo = jnp.where(n == 0, 0, jnp.searchsorted(ts, t0, side="right"))
         hi = jnp.searchsorted(ts, t1, side="right")
         dense_bar = outputs_bar(t0, t1, dense, lo, hi)
-        g_d, g_y, g_k = pull((y_bar, k_bar, dense_bar))
-        return n - 1, g_y, g_k, _add(d_bar, g_d)
+        y1_bar = _add(y_bar, dense_bar["y1"])
+        g_y, g_d = erk_step_vjp(solver.tableau, f_vjp, t0, t1, y0, k, y1_bar, dense_bar["k"], zero_d)
+        return n - 1, _add(g_y, dense_bar["y0"]), _add(d_bar, g_d)
 
     zero_y = jax.tree.map(jnp.zeros_like, y_like)
-    zero_d = jax.tree.map(jnp.zeros_like, diff)
-    k_zero = zero_y if fsal else None
-    carry = (n_steps - 1, zero_y, k_zero, zero_d)
-    _, y_bar, k_bar, d_bar = jax.lax.while_loop(lambda c: c[0] >= 0, body, carry)
-    if fsal:  # the first step's first stage, f(t0, y0)
-        _, pull = jax.vjp(lambda d, y: f(d, step_t[0], y), diff, y_like)
-        g_d, g_y = pull(k_bar)
-        d_bar, y_bar = _add(d_bar, g_d), _add(y_bar, g_y)
+    _, y_bar, d_bar = jax.lax.while_loop(lambda c: c[0] >= 0, body, (n_steps - 1, zero_y, zero_d))
     _, pull = jax.vjp(lambda d: initial(*eqx.combine(d, nondiff)), diff)
     (g_d,) = pull(y_bar)
     return _add(d_bar, g_d)
