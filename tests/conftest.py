@@ -1,18 +1,43 @@
 import os
 from pathlib import Path
 
-# The commands' persistent compilation cache stays off in the tests (commands run in-process here;
-# the cache is exercised by the sweep tests in subprocesses and measured in benchmarks/). A cache
-# for the test session would shorten a first run only by programs compiled twice in it, and JAX
-# does not store the solver programs (their equinox runtime checks are host callbacks); the
-# costliest repeated one, the static-balance terms, is kept in the process by neckjax.study.cohort. It
-# would also switch on neckjax's own program store and kept sweep plans under the tests.
+# neckjax's own switch stays off in the tests: commands run in-process here and keep no programs
+# or sweep plans of their own (neckjax.core.executables; exercised by the sweep and executables
+# tests in subprocesses, measured in benchmarks/). JAX's persistent compilation cache is on for the
+# test session instead (pytest_configure): one directory for all test processes, removed at the
+# end, so that a program compiled twice in a session (in another test process, or after a module's
+# jax.clear_caches) is compiled once. JAX does not store programs with host callbacks, and equinox's
+# runtime checks (diffrax's checks of ts and dt0) are host callbacks unless EQX_ON_ERROR=nan, which
+# the commands set too (neckjax.__main__); it must be set before equinox is imported.
 os.environ.setdefault("NECKJAX_COMPILATION_CACHE", "off")
+os.environ.setdefault("EQX_ON_ERROR", "nan")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+_SESSION_CACHE = "NECKJAX_TEST_SESSION_XLA_CACHE"
+
+
+def pytest_configure(config):
+    import tempfile
+
+    if _SESSION_CACHE not in os.environ:  # the controlling process; its test processes inherit it
+        os.environ[_SESSION_CACHE] = tempfile.mkdtemp(prefix="neckjax-tests-xla-")
+        config._neckjax_session_cache = os.environ[_SESSION_CACHE]
+    jax.config.update("jax_compilation_cache_dir", os.environ[_SESSION_CACHE])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def pytest_unconfigure(config):
+    import shutil
+
+    d = getattr(config, "_neckjax_session_cache", None)
+    if d:
+        shutil.rmtree(d, ignore_errors=True)
+        del os.environ[_SESSION_CACHE]
+
 
 from neckjax.params import resources  # noqa: E402
 

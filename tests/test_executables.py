@@ -137,6 +137,7 @@ def _step(tmp_path, mode):
     script = tmp_path / "step.py"
     script.write_text(STEP)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env.pop("NECKJAX_COMPILATION_CACHE", None)  # the script sets JAX's cache itself; the tests' "off" would stop the store
     r = subprocess.run([sys.executable, str(script), str(tmp_path / "cache"), mode], env=env, capture_output=True,
                        text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]

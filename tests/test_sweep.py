@@ -244,7 +244,7 @@ def test_queue_equals_vmapped_groups(model):
         assert int(steps2[j]) == int(traj.num_steps[0]) and int(result[j]) == int(traj.result[0])
 
 
-def test_kept_plan_is_the_built_plan(model, tmp_path):
+def test_kept_plan_is_the_built_plan(model, tmp_path, monkeypatch):
     """A cohort sweep's runs are kept in the compilation cache: the second call loads the plan
     the first built (the same chunk inputs, bit for bit); another cohort file, an unreadable
     entry or no cache builds it again. The solver steps of a call are kept as the next call's
@@ -256,7 +256,9 @@ def test_kept_plan_is_the_built_plan(model, tmp_path):
     cohort = tmp_path / "cohort"
     shutil.copytree(default_cohort_dir(), cohort)
     spec = {"cohort": str(cohort), "subjects": ["SYN01"], "conditions": ["lateral_relaxed", "extension_cocontracted"]}
+    monkeypatch.delenv("NECKJAX_COMPILATION_CACHE")  # neckjax's switch, off in the tests, follows JAX's cache here
     was = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None)
     try:
         assert W_kept.kept_plan(model, spec, log=lambda *a: None)[1] is False  # no cache: nothing kept
         assert W_kept._kept_dir() is None

@@ -62,9 +62,12 @@ def source_fingerprint() -> str:
 
 
 def executable_dir() -> Path | None:
-    """``<compilation cache>/executables``, or None when JAX's persistent cache is off."""
+    """``<compilation cache>/executables``, or None when JAX's persistent cache is off or
+    ``$NECKJAX_COMPILATION_CACHE`` is "off" (JAX's cache may then still be in use)."""
     import jax
 
+    if os.environ.get("NECKJAX_COMPILATION_CACHE", "").lower() in ("off", "0", "none", "false"):
+        return None
     d = jax.config.jax_compilation_cache_dir
     return Path(d) / "executables" if d else None
 
