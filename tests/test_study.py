@@ -4,12 +4,23 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import DATA
 
 from neckjax.analysis.metrics import CONTRIBUTORS, PHASES, REFERENCE_JOINT, analyse_run
 from neckjax.cli.commands import main
 from neckjax.params.cohort_io import default_cohort_dir, read_cohort
+from neckjax.study import accuracy as ACC
 from neckjax.study import cohort as C
 from neckjax.study.runs import run_study
+
+
+ACCURACY_REFERENCE = DATA / "accuracy" / "study_dopri8.npz"  # scripts/accuracy_reference.py write
+
+
+@pytest.fixture(scope="module")
+def whole_study(model):
+    """The default study of the embedded cohort, all 60 runs (slow tier only)."""
+    return run_study(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
 
 
 @pytest.fixture(scope="module")
@@ -237,8 +248,8 @@ def test_every_run_accelerates_and_decelerates(one_subject):
 
 
 @pytest.mark.slow  # the whole default study: 60 runs (~1-2 min on two cores)
-def test_every_run_of_the_default_study_accelerates_and_decelerates(model):
-    res = run_study(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
+def test_every_run_of_the_default_study_accelerates_and_decelerates(whole_study):
+    res = whole_study
     assert len(res["runs"]) == 60
     assert _phase_bounds_ok(res) == []
 
@@ -278,7 +289,47 @@ def test_impulse_shares_do_not_depend_on_rounding(model, one_subject):
 
 
 @pytest.mark.slow  # three whole default studies (~5 min on two cores)
-def test_impulse_shares_of_every_subject_do_not_depend_on_rounding(model):
+def test_impulse_shares_of_every_subject_do_not_depend_on_rounding(model, whole_study):
     coh = read_cohort(default_cohort_dir())
-    for name, d in _rounding_check(model, coh, run_study(model, coh, log=lambda *a: None)).items():
+    for name, d in _rounding_check(model, coh, whole_study).items():
         assert len(d) == 6 and (d < 0.2).all(), (name, d.to_dict())
+
+
+def _meets_contract(res, runs=None):
+    err = ACC.contract_errors(ACC.contract_outputs(res), ACC.load_reference(ACCURACY_REFERENCE), runs)
+    print({k: f"{err[k]:.3g} (bound {ACC.CONTRACT[k]:g}; worst {err['worst'][k]})" for k in ACC.CONTRACT})
+    for k, bound in ACC.CONTRACT.items():
+        assert err[k] <= bound, (k, err[k], err["worst"][k])
+
+
+def test_first_subject_meets_the_accuracy_contract(one_subject):
+    """The accuracy contract (neckjax.study.accuracy): the default options against Dopri8 at rtol
+    1e-10 on the first subject's six runs (every run in the slow test below): every coordinate
+    within 1e-4 rad at every 1 ms sample, every impulse share within 0.2 percentage points, every
+    peak head kinematic within 1e-3 relative."""
+    coh, res = one_subject
+    assert len(res["runs"]) == 6
+    _meets_contract(res)
+
+
+@pytest.mark.slow  # uses the whole default study (shared with the tests above)
+def test_default_study_meets_the_accuracy_contract(whole_study):
+    assert len(whole_study["runs"]) == 60
+    _meets_contract(whole_study)
+
+
+def test_contract_errors_see_a_moved_output():
+    """The comparison itself: the reference against itself is exact; one coordinate moved by
+    2e-4 rad, one share by 0.3 points or one peak by 0.2 % is found, at its run."""
+    ref = ACC.load_reference(ACCURACY_REFERENCE)
+    assert len(ref["runs"]) == 60 and "dopri8" in ref["note"]
+    err = ACC.contract_errors(ref, ref)
+    assert all(err[k] == 0.0 for k in ACC.CONTRACT)
+    moved = dict(ref, q=ref["q"].copy(), shares=ref["shares"].copy(), peaks=ref["peaks"].copy())
+    moved["q"][7, 100, 3] += 2e-4
+    moved["shares"].iloc[11] += 0.3
+    moved["peaks"].iloc[5, 2] *= 1.002
+    err = ACC.contract_errors(moved, ref)
+    assert abs(err["trajectory_rad"] - 2e-4) < 1e-12 and err["worst"]["trajectory_rad"].startswith(ref["runs"][7])
+    assert abs(err["share_points"] - 0.3) < 1e-9
+    assert abs(err["peak_relative"] - 2e-3) < 1e-9 and err["worst"]["peak_relative"].startswith(ref["runs"][5])
