@@ -262,7 +262,7 @@ def _share_table(res):
     return imp.set_index(["subject", "condition", "phase", "contributor"])["normalized"] * 100.0
 
 
-def _rounding_check(model, cohort, base):
+def _rounding_check(model, cohort, base, variants=("rtol 1e-8", "2 lanes")):
     """Shares of ``base`` (rtol 1e-6, 8 lanes) against rtol 1e-8 (8 lanes) and against 2 lanes
     (rtol 1e-6): the largest move per condition, in percentage points."""
     from neckjax.simulate.ode import Options
@@ -271,6 +271,8 @@ def _rounding_check(model, cohort, base):
     moves = {}
     for name, kw in (("rtol 1e-8", dict(options=Options(muscles="rigid", rtol=1e-8, atol=1e-10, max_steps=200_000))),
                      ("2 lanes", dict(lanes=2))):
+        if name not in variants:
+            continue
         other = _share_table(run_study(model, cohort, log=lambda *a: None, **kw))
         d = (other - ref).abs()
         moves[name] = d.groupby(level="condition").max()
@@ -280,12 +282,15 @@ def _rounding_check(model, cohort, base):
 
 def test_impulse_shares_do_not_depend_on_rounding(model, one_subject):
     """Must show (first subject here, every subject in the slow test below): the impulse shares
-    move by less than 0.2 percentage points between rtol 1e-6 and 1e-8 and between lane widths
-    8 and 2 (which round differently, README 'sweep'), in every condition. Two more studies of one
-    subject: the dearest test of this module."""
+    move by less than 0.2 percentage points between lane widths 8 and 2 (which round differently,
+    docs/sweeps.md), in every condition. The tolerance half of the check (rtol 1e-6 against 1e-8)
+    is the accuracy contract's here (test_first_subject_meets_the_accuracy_contract: against
+    Dopri8 at rtol 1e-10); the slow test runs both."""
     coh, res = one_subject
-    for name, d in _rounding_check(model, coh, res).items():
+    moves = _rounding_check(model, coh, res, variants=("2 lanes",))
+    for name, d in moves.items():
         assert len(d) == 6 and (d < 0.2).all(), (name, d.to_dict())
+    assert list(moves) == ["2 lanes"]
 
 
 @pytest.mark.slow  # three whole default studies (~5 min on two cores)
