@@ -1,7 +1,7 @@
 """The reference of the study's accuracy contract (neckjax.study.accuracy), and a check against it.
 
     python scripts/accuracy_reference.py write [--out tests/data/accuracy/study_dopri8.npz]
-    python scripts/accuracy_reference.py check [--ref ...] [--solver tsit5] [--rtol 1e-6] [--pcoeff 0 --icoeff 1]
+    python scripts/accuracy_reference.py check [--ref ...] [--solver tsit5] [--rtol 1e-6] [--pcoeff 0 --icoeff 1] [--save F]
 
 ``write`` runs the default study (embedded SYNTHETIC cohort, planar runs, rigid tendons) with
 Dopri8 at rtol 1e-10 and writes the compared outputs. ``check`` runs the study with the given
@@ -42,6 +42,7 @@ def main(argv=None):
                       ("max_steps", int)):
         c.add_argument(f"--{name.replace('_', '-')}", type=typ)
     c.add_argument("--lanes", type=int)
+    c.add_argument("--save", type=Path, help="also write the compared outputs here (.npz)")
     a = p.parse_args(argv)
     model = neckjax.load_model()
     cohort = read_cohort(default_cohort_dir())
@@ -59,7 +60,10 @@ def main(argv=None):
     t0 = time.perf_counter()
     res = run_study(model, cohort, options=Options(muscles="rigid", **kw), lanes=a.lanes, log=lambda *x: None)
     wall = time.perf_counter() - t0
-    err = ACC.contract_errors(ACC.contract_outputs(res), ACC.load_reference(a.ref))
+    out = ACC.contract_outputs(res)
+    if a.save:
+        ACC.save_reference(out, a.save, f"default study, {kw or 'default options'}, lanes {a.lanes}")
+    err = ACC.contract_errors(out, ACC.load_reference(a.ref))
     steps = np.asarray(res["trajectory"].num_steps)
     print(json.dumps({"options": kw, "lanes": a.lanes, "errors": {k: err[k] for k in ACC.CONTRACT},
                       "bounds": ACC.CONTRACT, "worst": err["worst"],
