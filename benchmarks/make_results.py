@@ -125,19 +125,23 @@ def section_batches() -> str:
     return s
 
 
+FIT_FILES = (("bench_fit.json", "checkpointed stage loop"), ("bench_fit_stage-replay.json", "stage-by-stage replay"))
+
+
 def section_fit() -> str:
-    res = load("bench_fit.json")
-    if not res:
+    items = [(n, label, r) for n, label in FIT_FILES if (r := load(n))]
+    if not items:
         return ""
+    res = items[0][2]
     s = "## A fit step against a forward batch (`bench_fit.py`)\n\n"
     s += (f"{res['runs']} runs, {res['muscles']} muscles, {res['parameters']} parameters; reverse mode through "
-          "the solver.\n\n")
-    s += table(["call", "compile (s)", "run (s)"], [
-        ["forward batch", res["forward"]["compile_s"], res["forward"]["run_s"]],
-        ["value and gradient", res["value_and_grad"]["compile_s"], res["value_and_grad"]["run_s"]],
-    ])
-    s += f"\nValue and gradient / forward run: **{g(res['gradient_over_forward'])}**.\n\n"
-    return s + sources(("bench_fit.json", res))
+          "the solver. One column pair per version of the replay adjoint's step (`neckjax.simulate.replay`).\n\n")
+    head = ["call"] + [f"{label}: {w}" for _, label, _ in items for w in ("compile (s)", "run (s)")]
+    rows = [[call] + [x for _, _, r in items for x in (r[key]["compile_s"], r[key]["run_s"])]
+            for call, key in (("forward batch", "forward"), ("value and gradient", "value_and_grad"))]
+    rows.append(["value and gradient / forward run"] + [x for _, _, r in items for x in ("", r["gradient_over_forward"])])
+    s += table(head, rows) + "\n"
+    return s + sources(*((n, r) for n, _, r in items))
 
 
 def section_curve() -> str:
