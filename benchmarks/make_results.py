@@ -141,6 +141,8 @@ def section_fit() -> str:
             for call, key in (("forward batch", "forward"), ("value and gradient", "value_and_grad"))]
     rows.append(["value and gradient / forward run"] + [x for _, _, r in items for x in ("", r["gradient_over_forward"])])
     s += table(head, rows) + "\n"
+    if len({machine_text(r.get("machine")) for _, _, r in items}) > 1:
+        s += "The column pairs were measured on different machines (below): compare within a pair only.\n\n"
     return s + sources(*((n, r) for n, _, r in items))
 
 
