@@ -10,11 +10,12 @@ and through the dense-output interpolation of the outputs that fall in it.
 This is the exact derivative of the discrete forward solution, the same one the checkpointed
 adjoint computes: diffrax's PID controller stops gradients through the step sizes, so the step
 times are constants of the solution, rejected trials leave the state unchanged, and what remains
-is the chain of accepted steps. Each step is replayed as a ``lax.scan`` over the stages of the
-solver's Butcher tableau (:func:`erk_step`), so its pullback holds one vector field and one
-vector-field transpose, with the stages' residuals kept by the scan. The first stage is evaluated
-at the recorded state in every step; for a first-same-as-last tableau (Tsit5, Dopri5, Bosh3) that
-is the previous step's last stage, f(t_n, y_n), so the derivative is the same.
+is the chain of accepted steps. Each step is replayed as a loop over the stages of the solver's
+Butcher tableau (:func:`erk_stages`), then pulled back stage by stage, last to first
+(:func:`erk_step_vjp`, one vector-field pullback per stage): the program holds the vector field
+and its pullback once each. The first stage is evaluated at the recorded state in every step;
+for a first-same-as-last tableau (Tsit5, Dopri5, Bosh3) that is the previous step's last stage,
+f(t_n, y_n), so the derivative is the same.
 
     ts, ys, result, stats = replay_solve((model, scenario), solve=..., vector_field=..., initial=...,
                                      solver=..., args_extra=options)
@@ -75,9 +76,10 @@ def erk_stages(tableau, f, t0, t1, y0):
 def erk_step_vjp(tableau, f_vjp, t0, t1, y0, k, y1_bar, k_bar, p_zero):
     """Pull ``(y1_bar, k_bar)`` back through the step ``y1 = y0 + sum_i b_i k_i`` of
     :func:`erk_stages` (``k``: its stages). ``f_vjp(t, y, v) -> (y_bar, p_bar)`` is the vector
-    field's pullback at (t, y), ``p`` its parameters (``p_zero``: zeros of their shape). Returns ``(y0_bar, p_bar)``. The stages are
-    visited last to first: each stage's cotangent collects ``h b_i y1_bar``, its own ``k_bar`` and
-    ``h a_ji Y_j_bar`` from the later stages j; one vector-field pullback per stage."""
+    field's pullback at (t, y), ``p`` its parameters (``p_zero``: zeros of their shape). Returns
+    ``(y0_bar, p_bar)``. The stages are visited last to first: the cotangent of ``k_i`` collects its
+    own ``k_bar``, ``b_i y1_bar`` and ``a_ji Y_j_bar`` from the later stages j, and ``h`` times it
+    is pulled back through the vector field at stage i (which evaluates the vector field again)."""
     a, c, b = _stage_matrices(tableau)
     h = t1 - t0
     s = tableau.num_stages
