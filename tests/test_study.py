@@ -13,7 +13,6 @@ from neckjax.study import accuracy as ACC
 from neckjax.study import cohort as C
 from neckjax.study.runs import run_study
 
-
 ACCURACY_REFERENCE = DATA / "accuracy" / "study_dopri8.npz"  # scripts/accuracy_reference.py write
 
 
@@ -312,7 +311,7 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
     1e-10 on the first subject's six runs: every coordinate within 1e-4 rad at every 1 ms sample,
     every impulse share within 0.2 percentage points, every peak head kinematic within 1e-3
     relative (measured in the whole study: 1.6e-5 rad, 7e-4 points, 1.1e-5)."""
-    coh, res = one_subject
+    _, res = one_subject
     assert len(res["runs"]) == 6
     _meets_contract(res)
 
