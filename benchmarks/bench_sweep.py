@@ -65,9 +65,10 @@ def curve(a):
     from neckjax.sweep import plan as W_plan
 
     model = neckjax.load_model()
-    plan = W_plan.make_plan(model, study_spec(a.t_end), log=print)
+    plan = W_plan.make_plan(model, study_spec(a.t_end, a.conditions), log=print)
     opt = plan.options
     res = {"machine": machine(), "load_before": load(), "t_end_s": a.t_end, "precision": "float64",
+           "conditions": a.conditions or "all six", "device": str(jax.devices()[0]),
            "what": "simulate_batch (one vmapped solve) of the study's impacts, cycled; one device", "rows": []}
     for n in a.sizes:
         idx = [i % plan.n_impacts for i in range(n)]
@@ -383,6 +384,7 @@ def main(argv=None):
     s.add_argument("--sizes", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64, 128])
     s.add_argument("--t-end", type=float, default=0.1)
     s.add_argument("--name", default=None)
+    s.add_argument("--conditions", nargs="+", default=None, help="the study's conditions to cycle (default: all six)")
     s.set_defaults(func=curve)
     s = sub.add_parser("precision")
     s.add_argument("--n", type=int, default=8)

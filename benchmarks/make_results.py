@@ -146,9 +146,9 @@ def section_fit() -> str:
     return s + sources(*((n, r) for n, _, r in items))
 
 
-def section_curve() -> str:
-    items = [(n, r) for n in ("bench_sweep_curve.json", "bench_sweep_curve1024.json", "bench_sweep_curve4096.json")
-             if (r := load(n))]
+def section_curve(names=("bench_sweep_curve.json", "bench_sweep_curve1024.json", "bench_sweep_curve4096.json"),
+                  heading="Batch size (`bench_sweep.py curve`)") -> str:
+    items = [(n, r) for n in names if (r := load(n))]
     if not items:
         return ""
     rows = []
@@ -158,8 +158,9 @@ def section_curve() -> str:
                          f"{r['steps_max']} / {g(r['steps_mean'])}", r["failed"], r["bytes_per_impact"] / 2**10])
     rows.sort(key=lambda r: r[0])
     first = items[0][1]
-    s = "## Batch size (`bench_sweep.py curve`)\n\n"
-    s += f"{first['what']}; {g(first['t_end_s'] * 1000)} ms impacts, {first['precision']}.\n\n"
+    s = f"## {heading}\n\n"
+    s += f"{first['what']}; {g(first['t_end_s'] * 1000)} ms impacts, {first['precision']}"
+    s += (f"; device {first['device']}.\n\n" if "device" in first else ".\n\n")
     s += table(["batch", "compile (s)", "run (s)", "impacts/s", "ms per impact", "solver steps (max / mean)",
                 "failed", "memory per impact (KiB)"], rows)
     return s + "\n" + sources(*items)
@@ -302,8 +303,10 @@ def section_kernel() -> str:
 
 
 def render() -> str:
-    parts = [HEADER, section_kernel(), section_batches(), section_fit(), section_curve(), section_precision(), section_opensim(),
-             section_commands(), section_resume(), section_throughput()]
+    parts = [HEADER, section_kernel(), section_batches(), section_fit(), section_curve(),
+             section_curve(("bench_sweep_gpu_curve.json",), "Batch size on a GPU (`gpu.sh`)"),
+             section_curve(("bench_sweep_gpu_study40.json",), "The 40 mild impacts on a GPU (`gpu.sh`)"),
+             section_precision(), section_opensim(), section_commands(), section_resume(), section_throughput()]
     return "\n".join(p for p in parts if p)
 
 

@@ -5,7 +5,7 @@
 
 ``write`` runs the default study (embedded SYNTHETIC cohort, planar runs, rigid tendons) with
 Dopri8 at rtol 1e-10 and writes the compared outputs. ``check`` runs the study with the given
-options (default: neckjax's defaults) and prints each error against the reference, its worst run,
+options (default: the study's, ``neckjax.study.STUDY_SOLVER``; each given option overrides one) and prints each error against the reference, its worst run,
 the contract's bound and the solver steps, as JSON.
 """
 
@@ -26,7 +26,7 @@ import neckjax  # noqa: E402
 from neckjax.params.cohort_io import default_cohort_dir, read_cohort  # noqa: E402
 from neckjax.simulate.ode import Options  # noqa: E402
 from neckjax.study import accuracy as ACC  # noqa: E402
-from neckjax.study import run_study  # noqa: E402
+from neckjax.study import run_study, study_options  # noqa: E402
 
 DEFAULT_REF = Path(__file__).resolve().parent.parent / "tests" / "data" / "accuracy" / "study_dopri8.npz"
 
@@ -58,7 +58,7 @@ def main(argv=None):
     kw = {k: getattr(a, k) for k in ("solver", "rtol", "atol", "pcoeff", "icoeff", "max_steps")
           if getattr(a, k) is not None}
     t0 = time.perf_counter()
-    res = run_study(model, cohort, options=Options(muscles="rigid", **kw), lanes=a.lanes, log=lambda *x: None)
+    res = run_study(model, cohort, options=study_options(**kw), lanes=a.lanes, log=lambda *x: None)
     wall = time.perf_counter() - t0
     out = ACC.contract_outputs(res)
     if a.save:

@@ -262,8 +262,9 @@ def _share_table(res):
 
 
 def _rounding_check(model, cohort, base, variants=("rtol 1e-8", "2 lanes")):
-    """Shares of ``base`` (rtol 1e-6, 8 lanes) against rtol 1e-8 (8 lanes) and against 2 lanes
-    (rtol 1e-6): the largest move per condition, in percentage points."""
+    """Shares of ``base`` (the study's solver, 8 lanes) against the integral controller at rtol
+    1e-8 (8 lanes) and against 2 lanes (the study's solver): the largest move per condition, in
+    percentage points."""
     from neckjax.simulate.ode import Options
 
     ref = _share_table(base)
@@ -282,8 +283,8 @@ def _rounding_check(model, cohort, base, variants=("rtol 1e-8", "2 lanes")):
 def test_impulse_shares_do_not_depend_on_rounding(model, one_subject):
     """Must show (first subject here, every subject in the slow test below): the impulse shares
     move by less than 0.2 percentage points between lane widths 8 and 2 (which round differently,
-    docs/sweeps.md), in every condition. The tolerance half of the check (rtol 1e-6 against 1e-8)
-    is the accuracy contract's here (test_first_subject_meets_the_accuracy_contract: against
+    docs/sweeps.md), in every condition. The tolerance half of the check (the study's solver against
+    another tolerance) is the accuracy contract's here (test_first_subject_meets_the_accuracy_contract: against
     Dopri8 at rtol 1e-10); the slow test runs both."""
     coh, res = one_subject
     moves = _rounding_check(model, coh, res, variants=("2 lanes",))
@@ -317,12 +318,11 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
 
 
 @pytest.mark.slow  # uses the whole default study (shared with the tests above)
-def test_default_study_shares_and_peaks_meet_the_accuracy_contract(whole_study):
-    """Every run's impulse shares and peak head kinematics (the study's outputs) meet the contract
-    (measured: 0.014 points, 2.3e-4 relative). The trajectories of 9 of the 60 runs do not at the
-    default rtol 1e-6 (up to 1.1e-3 rad, late in runs whose head turns 2-4 rad; docs/solver.md)."""
+def test_default_study_meets_the_accuracy_contract(whole_study):
+    """Must show: all 60 runs of the default study (neckjax.study.STUDY_SOLVER) meet the whole
+    contract (measured: 7.7e-5 rad, 0.0024 points, 1.1e-5 relative; docs/solver.md)."""
     assert len(whole_study["runs"]) == 60
-    _meets_contract(whole_study, kinds=("share_points", "peak_relative"))
+    _meets_contract(whole_study)
 
 
 def test_contract_errors_see_a_moved_output():

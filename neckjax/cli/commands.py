@@ -218,8 +218,7 @@ def _cmd_study(args) -> int:
     from ..core.outputs import claim_dir
     from ..model.build import load_model
     from ..params.cohort_io import default_cohort_dir, read_cohort
-    from ..simulate.ode import Options
-    from ..study.runs import STUDY_FILES, run_study, write_study
+    from ..study.runs import STUDY_FILES, run_study, study_options, write_study
 
     t0 = time.perf_counter()
     log = (lambda *a: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
@@ -234,7 +233,7 @@ def _cmd_study(args) -> int:
         model = scale_model(model, calibration_scale(args.calibration, log))
     if args.scale:  # on top of the calibration's
         model = scale_model(model, parse_scale(args.scale))
-    opts = Options(muscles=args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e)
+    opts = study_options(args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e)
     try:
         results = run_study(model, cohort, opts, strength_reference=args.strength_reference, log=log,
                             moment_arms=args.moment_arms, planar=args.out_of_plane == "locked")

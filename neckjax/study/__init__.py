@@ -6,6 +6,7 @@ from .runs import (  # noqa: F401
     MILD_CONDITIONS,
     Run,
     STUDY_FILES,
+    STUDY_SOLVER,
     TYPICAL_STEPS,
     build_runs,
     football_load,
@@ -14,6 +15,7 @@ from .runs import (  # noqa: F401
     mild_load,
     run_study,
     scenarios,
+    study_options,
     summary_table,
     write_study,
 )

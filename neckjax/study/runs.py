@@ -29,6 +29,18 @@ FOOTBALL = {"peak_N": 2000.0, "duration_s": 0.015}
 MILD_CONDITIONS = ("extension_relaxed", "extension_cocontracted", "lateral_relaxed", "lateral_cocontracted")
 FOOTBALL_CONDITIONS = ("football_extension", "football_lateral")
 
+# The study's solver settings: Tsit5 with a PI step-size controller at rtol 5e-8. The cheapest
+# setting measured that meets the accuracy contract (neckjax.study.accuracy) on all 60 runs; it
+# takes as many solver steps as neckjax's general default (rtol 1e-6, integral controller), whose
+# trajectories miss the contract in 9 runs (docs/solver.md).
+STUDY_SOLVER = {"rtol": 5e-8, "atol": 5e-10, "pcoeff": 0.4, "icoeff": 0.3}
+
+
+def study_options(muscles: str = "rigid", **kw) -> Options:
+    """The study's :class:`~neckjax.simulate.ode.Options`: :data:`STUDY_SOLVER` and ``muscles``;
+    ``kw`` sets other options (or overrides the solver's)."""
+    return Options(muscles=muscles, **{**STUDY_SOLVER, **kw})
+
 
 @dataclass(frozen=True)
 class Run:
@@ -174,13 +186,14 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
               log=print, moment_arms: str = "rigid", planar: bool = True, lanes: int | None = None):
     """Build, integrate (a queue on vmapped lanes per local device) and analyse the whole study. Returns a dict of
     results.
+    ``options``: default :func:`study_options` (rigid tendons, :data:`STUDY_SOLVER`).
     ``moment_arms``: how eq. 10's dl/dtheta is taken (:func:`neckjax.analysis.metrics.analyse_run`).
     ``planar``: every run restricted to its plane (default, as the paper) or free in 3-D (:func:`free_mask`).
     ``lanes``: width of the vmapped solve (default: 8 on CPU, :data:`neckjax.batch.lanes.AUTO_LANES`)."""
     if moment_arms not in A.MOMENT_ARMS:
         raise ValueError(f"moment_arms must be one of {A.MOMENT_ARMS}, got {moment_arms!r}")
     t0 = time.perf_counter()
-    options = options or Options(muscles="rigid")
+    options = options or study_options()
     log(f"building {len(cohort.subjects)} subject models and activation sets...")
     runs, models, activations = build_runs(base, cohort, strength_reference, log=log, planar=planar)
     t_build = time.perf_counter() - t0
