@@ -308,10 +308,10 @@ def _meets_contract(res, kinds=tuple(ACC.CONTRACT)):
 
 
 def test_first_subject_meets_the_accuracy_contract(one_subject):
-    """The accuracy contract (neckjax.study.accuracy): the default options against Dopri8 at rtol
-    1e-10 on the first subject's six runs: every coordinate within 1e-4 rad at every 1 ms sample,
-    every impulse share within 0.2 percentage points, every peak head kinematic within 1e-3
-    relative (measured in the whole study: 1.6e-5 rad, 7e-4 points, 1.1e-5)."""
+    """The accuracy contract (neckjax.study.accuracy): the study's solver (STUDY_SOLVER) against
+    Dopri8 at rtol 1e-10 on the first subject's six runs: every coordinate within 1e-4 rad at
+    every 1 ms sample, every impulse share within 0.2 percentage points, every peak head kinematic
+    within 1e-3 relative (measured on all 60 runs: 7.7e-5 rad, 0.0024 points, 1.1e-5)."""
     _, res = one_subject
     assert len(res["runs"]) == 6
     _meets_contract(res)

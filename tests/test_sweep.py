@@ -212,16 +212,20 @@ def test_queue_order_does_not_change_results(model):
             assert np.array_equal(np.asarray(x)[:3], np.asarray(y)[back])
 
 
+def _three_queued_runs(model):
+    """Three runs of the small sweep (their solver steps all differ, measured: the test below
+    checks it) and their output times."""
+    plan = W_plan.make_plan(model, small_spec(), log=lambda *a: None)
+    m, s = W_plan.chunk_inputs(plan, [0, 3, 4], jnp.float64)
+    return plan, m, s, np.asarray(s.ts[0])
+
+
 def test_queue_equals_vmapped_groups(model):
     """Three runs queued on 2 lanes (a lane takes the third run when its first ends) give the
     trajectories of diffrax's own vmapped solve of width 2, bit for bit."""
     from neckjax.simulate.refill import integrate_queue
 
-    spec = small_spec()
-    plan = W_plan.make_plan(model, spec, log=lambda *a: None)
-    idx = [0, 3, 4]
-    m, s = W_plan.chunk_inputs(plan, idx, jnp.float64)
-    ts = np.asarray(s.ts[0])
+    plan, m, s, ts = _three_queued_runs(model)
     ys, ts_saved, result, steps = jax.jit(lambda m, s: integrate_queue(m, s, plan.options, 2, ts))(m, s)
     for j in range(3):
         one = lambda x, j=j: np.stack([np.asarray(x)[j]] * 2)  # noqa: E731
@@ -231,14 +235,23 @@ def test_queue_equals_vmapped_groups(model):
         assert np.array_equal(np.asarray(ts_saved[j]), np.asarray(traj.ts[0]))
         assert int(steps[j]) == int(traj.num_steps[0]) and int(result[j]) == 0
     assert len({int(x) for x in steps}) == 3
-    # a step budget that the dearest run exceeds: it stops there (result 1, outputs +inf from then
-    # on, as diffrax leaves them) and the lane takes the next run, which is unaffected
-    opt = dataclasses.replace(plan.options, max_steps=int(np.sort(np.asarray(steps))[1]))
+
+
+def test_queue_lane_goes_on_after_a_run_exceeds_the_step_budget(model):
+    """A step budget that the dearest of the three runs exceeds: it stops there (result 1, outputs
+    +inf from then on, as diffrax leaves them) and the lane takes the next run, which is unaffected
+    (each run equal to diffrax's own vmapped solve under the same budget, bit for bit)."""
+    from neckjax.simulate.refill import integrate_queue
+
+    plan, m, s, ts = _three_queued_runs(model)
+    pair = [(jax.tree.map(lambda x, j=j: np.stack([np.asarray(x)[j]] * 2), m),
+             jax.tree.map(lambda x, j=j: np.stack([np.asarray(x)[j]] * 2), s)) for j in range(3)]
+    steps = [int(simulate_batch(mj, sj, plan.options, model_batched=True).num_steps[0]) for mj, sj in pair]
+    opt = dataclasses.replace(plan.options, max_steps=int(np.sort(steps)[1]))
     ys, ts_saved, result, steps2 = jax.jit(lambda m, s: integrate_queue(m, s, opt, 2, ts))(m, s)
     assert sorted(np.asarray(result).tolist()) == [0, 0, 1]
-    for j in range(3):
-        one = lambda x, j=j: np.stack([np.asarray(x)[j]] * 2)  # noqa: E731
-        traj = simulate_batch(jax.tree.map(one, m), jax.tree.map(one, s), opt, model_batched=True)
+    for j, (mj, sj) in enumerate(pair):
+        traj = simulate_batch(mj, sj, opt, model_batched=True)
         assert np.array_equal(np.asarray(ys.q[j]), np.asarray(traj.q[0]))
         assert np.array_equal(np.asarray(ts_saved[j]), np.asarray(traj.ts[0]))
         assert int(steps2[j]) == int(traj.num_steps[0]) and int(result[j]) == int(traj.result[0])

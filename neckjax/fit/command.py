@@ -80,6 +80,11 @@ def add_arguments(s: argparse.ArgumentParser):
     s.add_argument("--bounds", type=float, nargs=2, default=(FitSettings.lower, FitSettings.upper),
                    metavar=("LOWER", "UPPER"), help="bounds of every factor (default %(default)s)")
     s.add_argument("--learning-rate", type=float, default=FitSettings.learning_rate, help="adam only")
+    s.add_argument("--ftol", type=float, default=FitSettings.ftol,
+                   help="a start stops when its loss falls below this: the loss's noise floor, where one is "
+                        "known (default %(default)s)")
+    s.add_argument("--gtol", type=float, default=FitSettings.gtol,
+                   help="a start stops when its gradient norm falls below this (default %(default)s)")
     s.add_argument("--stall-rtol", type=float, default=FitSettings.stall_rtol,
                    help="a start stops when its loss falls by less than this (relative) in --stall-steps "
                         "steps in a row (default %(default)s)")
@@ -175,7 +180,8 @@ def run(args) -> int:
         channels = args.channels.split(",") if args.channels else None
         settings = FitSettings(optimizer=args.optimizer, steps=args.steps, starts=args.starts,
                                lower=args.bounds[0], upper=args.bounds[1], learning_rate=args.learning_rate,
-                               stall_rtol=args.stall_rtol, stall_steps=args.stall_steps, seed=args.seed)
+                               ftol=args.ftol, gtol=args.gtol, stall_rtol=args.stall_rtol,
+                               stall_steps=args.stall_steps, seed=args.seed)
         keys = args.keys.split(",")
         target = [str(t) for t in args.target] if kind == "nbdl" else str(args.target[0])
         problem = build_problem(kind, target, keys, args.scenario, args.params, args.include_excluded, log,
