@@ -146,9 +146,10 @@ def precision(a):
     save("precision", res)
 
 
-def _twin_specs(n, t_end, ligament_rate=True):
-    """The study's first n mild impacts as scenario dicts for the OpenSim twin, and each impact's
-    neckjax model (the subject's, scaled geometry and strength) to export for it."""
+def _twin_specs(n, t_end, ligament_rate=True, conditions=None):
+    """The study's first n mild impacts (or impacts of ``conditions``) as scenario dicts for the
+    OpenSim twin, and each impact's neckjax model (the subject's, scaled geometry and strength) to
+    export for it."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -160,7 +161,7 @@ def _twin_specs(n, t_end, ligament_rate=True):
 
     model = neckjax.load_model()
     runs, models, _ = S.build_runs(model, read_cohort(default_cohort_dir()), log=lambda *a: None)
-    keep = [k for k, r in enumerate(runs) if r.condition in S.MILD_CONDITIONS][:n]
+    keep = [k for k, r in enumerate(runs) if r.condition in (conditions or S.MILD_CONDITIONS)][:n]
     t = model.topology
     specs = []
     for k in keep:

@@ -4,7 +4,7 @@
     python benchmarks/make_results.py --check    # exit 1 if RESULTS.md is not what the JSON files give
 
 Every number in RESULTS.md comes from a JSON file written by a benchmark script
-(``bench_batch.py``, ``bench_fit.py``, ``bench_sweep.py``); every table names the files it is
+(``bench_study.py``, ``bench_batch.py``, ``bench_fit.py``, ``bench_sweep.py``); every table names the files it is
 made from, with their machine and date. Nothing is measured here.
 """
 
@@ -88,6 +88,46 @@ def table(header: list[str], rows: list[list]) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(c if isinstance(c, str) else g(c) for c in r) + " |" for r in rows]
     return "\n".join(out) + "\n"
+
+
+def section_study() -> str:
+    """The benchmark of record (bench_study.py): every bench_study*.json, one table each."""
+    out = []
+    for path in sorted(RESULTS.glob("bench_study*.json")):
+        res = json.loads(path.read_text())
+        osim, nj, cores = res["opensim"], res["neckjax"], res["cores"]
+        rows = []
+        for grp in ("mild", "football"):
+            if grp in nj:
+                o = osim[grp]["serial_s"]
+                rows.append([f"{nj[grp]['impacts']} {grp} impacts, integration", o, nj[grp]["run_s"],
+                             res["per_core"][f"{grp} integration"]])
+                rows.append([f"{nj[grp]['impacts']} {grp} impacts, first call (compilation + run)", o,
+                             nj[grp]["first_call_s"], res["per_core"][f"{grp} integration, first call"]])
+        if "study command" in nj:
+            o = osim["mild"]["serial_s"] + osim["football"]["serial_s"]
+            c = nj["study command"]
+            rows.append(["`neckjax study` (60 runs), first call, empty caches", o, c["first_call_s"],
+                         res["per_core"]["study, first call"]])
+            rows.append(["`neckjax study` (60 runs), cached call", o, c["cached_call_s"],
+                         res["per_core"]["study, cached call"]])
+        if "gradient" in nj:
+            gr = nj["gradient"]
+            rows.append([f"{gr['impacts']} mild impacts, value and gradient ({gr['parameters']} parameters)",
+                         osim["mild"]["serial_s"], gr["value_and_grad"]["run_s"],
+                         res["per_core"]["mild gradient (against one OpenSim forward pass)"]])
+        s = f"## The benchmark of record (`bench_study.py`, `results/{path.name}`)\n\n"
+        s += (f"OpenSim 4.6 serially (exported subject models, rate-dependent ligaments, rigid tendons) against "
+              f"neckjax with the study's solver ({res['solver']}), {g(res['t_end_s'] * 1000)} ms runs. Per-core "
+              f"ratio: OpenSim's serial time / (neckjax's time × {cores} cores).\n\n")
+        s += table(["what", "OpenSim serial (s)", "neckjax (s)", "per-core ratio"], rows)
+        if "gradient" in nj:
+            gr = nj["gradient"]
+            s += (f"\nGradient: value and gradient {g(gr['value_and_grad']['run_s'])} s against the forward pass "
+                  f"{g(gr['forward']['run_s'])} s, **{g(gr['gradient_over_forward'])}×**; compile "
+                  f"{g(gr['value_and_grad']['compile_s'])} s and {g(gr['forward']['compile_s'])} s.\n")
+        out.append(s + "\n" + sources((path.name, res)))
+    return "\n".join(out)
 
 
 def section_batches() -> str:
@@ -303,7 +343,7 @@ def section_kernel() -> str:
 
 
 def render() -> str:
-    parts = [HEADER, section_kernel(), section_batches(), section_fit(), section_curve(),
+    parts = [HEADER, section_study(), section_kernel(), section_batches(), section_fit(), section_curve(),
              section_curve(("bench_sweep_gpu_curve.json",), "Batch size on a GPU (`gpu.sh`)"),
              section_curve(("bench_sweep_gpu_study40.json",), "The 40 mild impacts on a GPU (`gpu.sh`)"),
              section_precision(), section_opensim(), section_commands(), section_resume(), section_throughput()]

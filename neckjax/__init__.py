@@ -23,7 +23,7 @@ _EXPORTS = {
     "stack": "simulate.ode",
     # cohorts and the study
     "Cohort": "params.cohort_io", "read_cohort": "params.cohort_io", "default_cohort_dir": "params.cohort_io",
-    "run_study": "study.runs", "write_study": "study.runs",
+    "run_study": "study.runs", "study_options": "study.runs", "write_study": "study.runs",
     # sweeps
     "read_spec": "sweep.spec", "run_sweep": "sweep.run",
     # packaged data
