@@ -23,6 +23,7 @@ go to ``benchmarks/results/bench_study[_NAME].json`` with the machine and date;
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
 import shutil
@@ -34,7 +35,8 @@ from pathlib import Path
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={CORES}")  # as `study` does
 # neckjax's program store, empty: the first calls below compile
-os.environ["NECKJAX_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="neckjax-bench-cache-")
+os.environ["NECKJAX_COMPILATION_CACHE"] = _STORE = tempfile.mkdtemp(prefix="neckjax-bench-cache-")
+atexit.register(shutil.rmtree, _STORE, True)
 
 import jax  # noqa: E402
 
@@ -52,14 +54,23 @@ def opensim_serial(n, conditions):
     tmp = tempfile.mkdtemp(prefix="neckjax-bench-osim-")
     try:
         jobs = list(zip(specs, _export_subjects(models, tmp, True)))
-        walls = []
+        walls, failures = [], []
         for k, job in enumerate(jobs):
-            walls.append(_twin_one(job))
+            for attempt in (1, 2):  # OpenSim's integrator has failed once at t = 0 on a run it then finished
+                t0 = time.perf_counter()
+                try:
+                    walls.append(_twin_one(job))
+                    break
+                except RuntimeError as e:
+                    failures.append({"impact": job[0]["name"], "attempt": attempt, "after_s": time.perf_counter() - t0,
+                                     "error": str(e).splitlines()[0][:300]})
+                    if attempt == 2:
+                        raise
             print(f"  OpenSim {k + 1}/{len(jobs)} {job[0]['name']}: {walls[-1]:.1f} s", flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {"impacts": len(jobs), "serial_s": float(sum(walls)), "per_impact_s": walls,
-            "names": [s["name"] for s in specs]}
+            "names": [s["name"] for s in specs], "failed_attempts": failures}
 
 
 def study_batch(n, conditions):
@@ -122,11 +133,10 @@ def gradient(n, conditions):
     """Forward and value-and-gradient of a trajectory loss over the runs (one compiled program each)."""
     import equinox as eqx
     import jax.numpy as jnp
+    from bench_fit import FIELDS, perturbed
 
     from neckjax.simulate.ode import solve
     from neckjax.study import runs as S
-
-    from bench_fit import FIELDS, perturbed
 
     base, mstack, sc, runs = study_batch(n, conditions)
     opts = S.study_options()

@@ -2,7 +2,8 @@
 # The GPU measurement, prepared to run in one short call on a machine with one GPU and JAX (CUDA)
 # installed: impacts per second of one vmapped batch of the study's impacts against the batch
 # size, up to 4096 lanes (`bench_sweep.py curve`), then the study's 40 mild impacts at their own
-# lane width (`bench_sweep.py curve --sizes 40`, the full 330 ms window).
+# lane width (`bench_sweep.py curve --sizes 40`, the full 330 ms window). Both use the sweep's solver
+# settings (the general default, rtol 1e-6), as the CPU curve in RESULTS.md does, not the study's.
 #
 #   benchmarks/gpu.sh [DEST]     # DEST: a folder the JSON results are copied to as well
 #

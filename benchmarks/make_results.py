@@ -117,8 +117,10 @@ def section_study() -> str:
                          osim["mild"]["serial_s"], gr["value_and_grad"]["run_s"],
                          res["per_core"]["mild gradient (against one OpenSim forward pass)"]])
         s = f"## The benchmark of record (`bench_study.py`, `results/{path.name}`)\n\n"
+        sv = res["solver"]
         s += (f"OpenSim 4.6 serially (exported subject models, rate-dependent ligaments, rigid tendons) against "
-              f"neckjax with the study's solver ({res['solver']}), {g(res['t_end_s'] * 1000)} ms runs. Per-core "
+              f"neckjax with the study's solver ({sv['name']}, PI controller pcoeff {g(sv['pcoeff'])} icoeff "
+              f"{g(sv['icoeff'])}, rtol {g(sv['rtol'])}), {g(res['t_end_s'] * 1000)} ms runs. Per-core "
               f"ratio: OpenSim's serial time / (neckjax's time × {cores} cores).\n\n")
         s += table(["what", "OpenSim serial (s)", "neckjax (s)", "per-core ratio"], rows)
         if "gradient" in nj:
@@ -345,7 +347,7 @@ def section_kernel() -> str:
 def render() -> str:
     parts = [HEADER, section_study(), section_kernel(), section_batches(), section_fit(), section_curve(),
              section_curve(("bench_sweep_gpu_curve.json",), "Batch size on a GPU (`gpu.sh`)"),
-             section_curve(("bench_sweep_gpu_study40.json",), "The 40 mild impacts on a GPU (`gpu.sh`)"),
+             section_curve(("bench_sweep_gpu_study40.json",), "The 40 mild impacts on a GPU (`gpu.sh`, the sweep's solver)"),
              section_precision(), section_opensim(), section_commands(), section_resume(), section_throughput()]
     return "\n".join(p for p in parts if p)
 

@@ -1,12 +1,14 @@
 """The reference of the study's accuracy contract (neckjax.study.accuracy), and a check against it.
 
     python scripts/accuracy_reference.py write [--out tests/data/accuracy/study_dopri8.npz]
-    python scripts/accuracy_reference.py check [--ref ...] [--solver tsit5] [--rtol 1e-6] [--pcoeff 0 --icoeff 1] [--save F]
+    python scripts/accuracy_reference.py check [--ref ...] [--solver tsit5] [--rtol 1e-6 --atol 1e-8] [--pcoeff 0 --icoeff 1] [--save F]
 
 ``write`` runs the default study (embedded SYNTHETIC cohort, planar runs, rigid tendons) with
 Dopri8 at rtol 1e-10 and writes the compared outputs. ``check`` runs the study with the given
-options (default: the study's, ``neckjax.study.STUDY_SOLVER``; each given option overrides one) and prints each error against the reference, its worst run,
-the contract's bound and the solver steps, as JSON.
+options and prints each error against the reference, its worst run, the contract's bound and the
+solver steps, as JSON. Without options it checks the study's own (``neckjax.study.STUDY_SOLVER``);
+each given option replaces one of them, so give ``--atol`` with ``--rtol``, and ``--pcoeff 0
+--icoeff 1`` for the integral controller.
 """
 
 from __future__ import annotations

@@ -281,8 +281,6 @@ def analyse_batch(base, models, scenarios, traj, options, runs, moment_arms: str
     arrays; ``moment_arms`` as :func:`analyse_run`."""
     import pandas as pd
 
-    pass
-
     if options.free_torso or scenarios.torso is not None:
         raise ValueError("the moment analysis takes moments about the T1-C7 joint centre fixed in ground: "
                          "it needs the torso fixed")
