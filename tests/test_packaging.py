@@ -249,5 +249,5 @@ def test_wheel_holds_the_package_data_and_not_the_gpl_curves(tmp_path):
     shipped = {f"neckjax/data/{p.relative_to(resources.DATA_DIR).as_posix()}"
                for p in resources.DATA_DIR.rglob("*") if p.is_file() and "__pycache__" not in p.parts}
     assert shipped <= names, sorted(shipped - names)[:5]
-    assert "neckjax/forces/__init__.py" in names and "neckjax/resources.py" in names
+    assert "neckjax/forces/__init__.py" in names and "neckjax/params/resources.py" in names
     assert not [n for n in names if "mattucci2012" in n or n.startswith("data/")]

@@ -6,7 +6,7 @@ import pytest
 from conftest import REPO
 
 from neckjax.cli.commands import main
-from neckjax.study.validate import HEAD_CHANNELS, score_channel
+from neckjax.study.validate import HEAD_CHANNELS, T1_FILTER_HZ, lowpass, score_channel
 
 SUBJECT = REPO / "data" / "nbdl-15g-frontal" / "subjects" / "PID1636.csv"
 
@@ -41,7 +41,10 @@ def test_validate_one_volunteer(tmp_path):
     head = pd.read_csv(out / "PID1636" / "head.csv")
     assert list(head.columns) == ["time_ms", *HEAD_CHANNELS]
     assert np.array_equal(head.time_ms, data.time_ms)
-    assert abs(head.head_x_disp_mm[0]) < 1e-9 and abs(head.head_y_rot_deg[0]) < 1e-9
+    # at t = 0 the head is at rest on the torso (q = 0): no displacement, and the rotation of the
+    # T1 drive's first sample, which the low-pass filter moves off the data's 0 (-1.2e-9 deg here)
+    t1_start = lowpass(data.t1_y_rot_deg.to_numpy(), 0.5e-3, T1_FILTER_HZ)[0]
+    assert head.head_x_disp_mm[0] == 0 and abs(head.head_y_rot_deg[0] - t1_start) < 1e-15
     scores = pd.read_csv(out / "scores.csv")
     assert set(scores.channel) == set(HEAD_CHANNELS) and len(scores) == 6
     assert scores[["corridor", "phase", "magnitude", "slope", "overall"]].apply(lambda c: c.between(0, 1)).all().all()
