@@ -37,10 +37,15 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={COR
 # neckjax's program store, empty: the first calls below compile
 os.environ["NECKJAX_COMPILATION_CACHE"] = _STORE = tempfile.mkdtemp(prefix="neckjax-bench-cache-")
 atexit.register(shutil.rmtree, _STORE, True)
+os.environ.setdefault("EQX_ON_ERROR", "nan")  # as the entry point sets it, so that the solver programs can be stored
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+from neckjax.core.runtime import enable_x64  # noqa: E402
+
+# float64, and JAX's compilation cache in that empty store, as the commands set them: a second
+# call of a program loads it instead of compiling it again
+enable_x64("float64")
 
 from bench_sweep import OUT, REPO, _export_subjects, _timed, _twin_one, _twin_specs, load  # noqa: E402
 from machine_info import machine  # noqa: E402
@@ -180,7 +185,7 @@ def main(argv=None):
     p.add_argument("--no-command", action="store_true", help="leave out `neckjax study` end to end")
     p.add_argument("--name", default=None, help="results file bench_study_<name>.json (default bench_study.json)")
     a = p.parse_args(argv)
-    res = {"machine": machine(), "cores": CORES, "load_before": load(), "t_end_s": T_END,
+    res = {"machine": machine(), "cores": CORES, "load_before": load(), "t_end_s": T_END, "program_store": True,
            "solver": dict(S.STUDY_SOLVER, name="tsit5"), "opensim": {}, "neckjax": {}, "per_core": {}}
     groups = {"mild": (a.mild, S.MILD_CONDITIONS), "football": (a.football, S.FOOTBALL_CONDITIONS)}
     for g, (n, conds) in groups.items():

@@ -97,10 +97,12 @@ def section_study() -> str:
         res = json.loads(path.read_text())
         osim, nj, cores = res["opensim"], res["neckjax"], res["cores"]
         rows = []
+        second = ("integration (second call)" if res.get("program_store", True)
+                  else "second call (compiled again: no program store in this run)")
         for grp in ("mild", "football"):
             if grp in nj:
                 o = osim[grp]["serial_s"]
-                rows.append([f"{nj[grp]['impacts']} {grp} impacts, integration", o, nj[grp]["run_s"],
+                rows.append([f"{nj[grp]['impacts']} {grp} impacts, {second}", o, nj[grp]["run_s"],
                              res["per_core"][f"{grp} integration"]])
                 rows.append([f"{nj[grp]['impacts']} {grp} impacts, first call (compilation + run)", o,
                              nj[grp]["first_call_s"], res["per_core"][f"{grp} integration, first call"]])
@@ -127,7 +129,9 @@ def section_study() -> str:
             gr = nj["gradient"]
             s += (f"\nGradient: value and gradient {g(gr['value_and_grad']['run_s'])} s against the forward pass "
                   f"{g(gr['forward']['run_s'])} s, **{g(gr['gradient_over_forward'])}×**; compile "
-                  f"{g(gr['value_and_grad']['compile_s'])} s and {g(gr['forward']['compile_s'])} s.\n")
+                  f"{g(gr['value_and_grad']['compile_s'])} s and {g(gr['forward']['compile_s'])} s. One vmapped "
+                  f"batch of all {gr['impacts']} runs. OpenSim gives no gradient; its per-core ratio above is "
+                  f"against one OpenSim forward pass.\n")
         out.append(s + "\n" + sources((path.name, res)))
     return "\n".join(out)
 
