@@ -7,7 +7,8 @@
    twin at accuracy 1e-6).
 2. neckjax's integration of the same impacts with the study's solver
    (:data:`neckjax.study.STUDY_SOLVER`), one queue per host device as ``study`` runs them: the
-   first call (compilation and run) and a second call of the compiled program.
+   first call (compilation and run) and a second call, which loads the stored program. Each
+   neckjax part runs in its own process with an empty program store.
 3. ``neckjax study`` end to end (60 runs, analysis, tables and figures; process start to files
    written): the first call with empty compilation caches, then the cached call.
 4. The gradient of a trajectory loss over the mild impacts with respect to log-factors on all six
@@ -119,6 +120,19 @@ def integration(n, conditions):
             "failed": int(np.sum(np.asarray(out["result"]) != 0))}
 
 
+def in_subprocess(fn: str, *args):
+    """``fn(*args)`` of this module in a fresh Python process (its own JAX, no OpenSim beside it);
+    returns its JSON result."""
+    import subprocess
+
+    code = f"import json, bench_study as B; print('@@' + json.dumps(B.{fn}(*{args!r})))"  # its own empty store
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parent, capture_output=True,
+                       text=True)
+    if r.returncode:
+        raise SystemExit(f"{fn}{args}: {r.stderr[-2000:]}")
+    return json.loads(next(line[2:] for line in r.stdout.splitlines() if line.startswith("@@")))
+
+
 def study_command():
     """`neckjax study` as a user runs it: first call with empty caches, then the cached call."""
     tmp = Path(tempfile.mkdtemp(prefix="neckjax-bench-study-"))
@@ -195,7 +209,7 @@ def main(argv=None):
     res["load_between"] = load()
     for g, (n, conds) in groups.items():
         if n:
-            r = res["neckjax"][g] = integration(n, conds)
+            r = res["neckjax"][g] = in_subprocess("integration", n, list(conds))
             osim = res["opensim"][g]["serial_s"]
             res["per_core"][f"{g} integration"] = per_core(osim, r["run_s"])
             res["per_core"][f"{g} integration, first call"] = per_core(osim, r["first_call_s"])
@@ -207,7 +221,7 @@ def main(argv=None):
         res["per_core"]["study, cached call"] = per_core(osim, r["cached_call_s"])
         print(f"neckjax study: first {r['first_call_s']:.1f} s, cached {r['cached_call_s']:.1f} s", flush=True)
     if not a.no_gradient and a.mild:
-        r = res["neckjax"]["gradient"] = gradient(a.mild, S.MILD_CONDITIONS)
+        r = res["neckjax"]["gradient"] = in_subprocess("gradient", a.mild, list(S.MILD_CONDITIONS))
         res["per_core"]["mild gradient (against one OpenSim forward pass)"] = per_core(
             res["opensim"]["mild"]["serial_s"], r["value_and_grad"]["run_s"])
     res["load_after"] = load()
