@@ -283,9 +283,10 @@ def _rounding_check(model, cohort, base, variants=("rtol 1e-8", "2 lanes")):
 def test_impulse_shares_do_not_depend_on_rounding(model, one_subject):
     """Must show (first subject here, every subject in the slow test below): the impulse shares
     move by less than 0.2 percentage points between lane widths 8 and 2 (which round differently,
-    docs/sweeps.md), in every condition. The tolerance half of the check (the study's solver against
-    another tolerance) is the accuracy contract's here (test_first_subject_meets_the_accuracy_contract: against
-    Dopri8 at rtol 1e-10); the slow test runs both."""
+    docs/sweeps.md), in every condition. The tolerance half of the check (the study's solver
+    against another tolerance) is the accuracy contract's here
+    (test_first_subject_meets_the_accuracy_contract: against Dopri8 at rtol 1e-10); the slow test
+    runs both."""
     coh, res = one_subject
     moves = _rounding_check(model, coh, res, variants=("2 lanes",))
     for name, d in moves.items():

@@ -31,8 +31,9 @@ FOOTBALL_CONDITIONS = ("football_extension", "football_lateral")
 
 # The study's solver settings: Tsit5 with a PI step-size controller at rtol 5e-8. The cheapest
 # setting measured that meets the accuracy contract (neckjax.study.accuracy) on all 60 runs; it
-# takes as many solver steps as neckjax's general default (rtol 1e-6, integral controller), whose
-# trajectories miss the contract in 9 runs (docs/solver.md).
+# takes as many solver steps in total as neckjax's general default (rtol 1e-6, integral
+# controller; more on the mild runs, fewer on the football ones), whose trajectories miss the
+# contract in 9 runs (docs/solver.md).
 STUDY_SOLVER = {"rtol": 5e-8, "atol": 5e-10, "pcoeff": 0.4, "icoeff": 0.3}
 
 
