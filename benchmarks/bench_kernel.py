@@ -7,9 +7,13 @@ after the other on the same machine: this machine's speed drifts by up to 2x ove
 float64, the fixed-torso model with 72 rigid-tendon muscles and 80 rate-dependent ligaments
 (``tests/data/twin/rigid_posterior.json`` with ligaments on):
 
-- the vector field alone at 1 lane and vmapped over ``--lanes``: compile time, the operations of
+- the vector field alone at 1 lane and vmapped over ``--lanes`` (the model, scenario and time as
+  arguments, as in a solve, not constants folded into the program): compile time, the operations of
   the compiled program's entry computation (fusions, dots, copies, gathers and scatters inside
   fusions), and the mean time of an evaluation (300 calls);
+- a profile of the vmapped vector field (``jax.profiler``, 100 evaluations): the time of its
+  operations (XLA thunks) per evaluation, by kind: the mass-matrix elimination loop, layout copies
+  and transposes, dots, gathers and scatters, other fusions; and the ten dearest operations;
 - the vector field's reverse-mode pullback: compile time;
 - ``simulate_batch`` of ``--lanes`` impacts (m_rate x 0.5 ... ), 300 ms at rtol 1e-6: compile
   time, run time (a second call), solver steps and time per step.
@@ -24,6 +28,7 @@ import collections
 import json
 import re
 import subprocess
+import tempfile
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -62,6 +67,54 @@ def timed_compile(fn, *args):
     return compiled, time.perf_counter() - t0
 
 
+# profiler events that are not operations of the program (executors, thread pools, Python frames;
+# and any name with a space, such as the runtime's "Handle input event recording")
+NOT_OPS = ("ThunkExecutor", "ThreadpoolListener", "$", "PjitFunction", "CommonPjRt", "ParseArguments", "end: ")
+
+
+def op_kind(name: str) -> str:
+    """The kind of an XLA CPU thunk, from its name (``copy_bitcast_fusion.6``, ``dot.64``, ...)."""
+    base = name.split(".")[0]
+    if "gather" in base or "scatter" in base:
+        return "gathers and scatters"
+    if base.startswith(("copy", "transpose")) or base in ("copy_bitcast_fusion", "transpose_copy_fusion"):
+        return "layout copies and transposes"
+    if base.startswith(("dot", "ynn_fusion")):
+        return "dots"
+    return "other operations"
+
+
+def profile_ops(compiled, *args, n=100) -> dict:
+    """Time of the program's operations per call, by kind (:func:`op_kind`; everything a ``while``
+    loop runs counts as the loop), from a ``jax.profiler`` trace of ``n`` calls. Profiling slows
+    each operation, so the total is above an unprofiled call; the shares are what it says."""
+    from jax.profiler import ProfileData
+
+    jax.block_until_ready(compiled(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(n):
+                r = compiled(*args)
+            jax.block_until_ready(r)
+        data = ProfileData.from_file(str(next(Path(d).rglob("*.xplane.pb"))))
+    kinds, ops = collections.Counter(), collections.Counter()
+    for plane in data.planes:
+        for line in plane.lines:
+            loop_end = -1.0
+            for e in sorted(line.events, key=lambda e: e.start_ns):
+                if e.name.startswith(NOT_OPS) or " " in e.name or e.start_ns < loop_end:
+                    continue  # (inside a loop: counted with it)
+                if e.name.startswith("while"):
+                    loop_end = e.start_ns + e.duration_ns
+                    kind = "loops (the mass-matrix elimination)"
+                else:
+                    kind = op_kind(e.name)
+                kinds[kind] += e.duration_ns / 1e3 / n
+                ops[e.name] += e.duration_ns / 1e3 / n
+    return {"calls": n, "total_us": sum(kinds.values()), "by_kind_us": dict(kinds.most_common()),
+            "dearest_us": dict(ops.most_common(10))}
+
+
 def mean_call_s(compiled, *args, n=300):
     jax.block_until_ready(compiled(*args))
     t0 = time.perf_counter()
@@ -91,12 +144,18 @@ def main(argv=None) -> int:
     except OSError:
         res["commit"] = None
 
-    vf = lambda y: ode.vector_field(t, y, (model, sc, opt))  # noqa: E731
-    c1, s1 = timed_compile(vf, y0)
-    ys = jax.tree.map(lambda x: jnp.stack([x] * a.lanes), y0)
-    cn, sn = timed_compile(jax.vmap(vf), ys)
-    res["vector_field"] = {"compile_s": s1, "eval_us": 1e6 * mean_call_s(c1, y0), "ops": program_ops(c1),
-                           "lanes_compile_s": sn, "lanes_eval_us": 1e6 * mean_call_s(cn, ys), "lanes_ops": program_ops(cn)}
+    # the model, scenario and time are arguments, as in a solve (a batch of models): closed over,
+    # XLA would fold the constant parts of the evaluation away
+    vf = lambda y, m, s, t: ode.vector_field(t, y, (m, s, opt))  # noqa: E731
+    t = jnp.asarray(t)
+    c1, s1 = timed_compile(vf, y0, model, sc, t)
+    stack = lambda x: jax.tree.map(lambda v: jnp.stack([v] * a.lanes), x)  # noqa: E731
+    lane_args = (stack(y0), ode.stack([scale_model(model, {"m_rate": 0.5 + 0.1 * k}) for k in range(a.lanes)]),
+                 stack(sc), t + 1e-4 * jnp.arange(a.lanes))
+    cn, sn = timed_compile(jax.vmap(vf), *lane_args)
+    res["vector_field"] = {"compile_s": s1, "eval_us": 1e6 * mean_call_s(c1, y0, model, sc, t), "ops": program_ops(c1),
+                           "lanes_compile_s": sn, "lanes_eval_us": 1e6 * mean_call_s(cn, *lane_args),
+                           "lanes_ops": program_ops(cn), "lanes_profile": profile_ops(cn, *lane_args)}
 
     def pullback(m, y):
         out, pull = jax.vjp(lambda m, y: ode.vector_field(t, y, (m, sc, opt)), m, y)

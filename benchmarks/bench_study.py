@@ -35,6 +35,9 @@ from pathlib import Path
 
 CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={CORES}")  # as `study` does
+from neckjax.__main__ import compile_level  # noqa: E402
+
+os.environ["XLA_FLAGS"] = compile_level(os.environ["XLA_FLAGS"])  # the commands' compile level
 # neckjax's program store, empty: the first calls below compile
 os.environ["NECKJAX_COMPILATION_CACHE"] = _STORE = tempfile.mkdtemp(prefix="neckjax-bench-cache-")
 atexit.register(shutil.rmtree, _STORE, True)

@@ -323,6 +323,11 @@ def section_throughput() -> str:
     return s + "\n" + sources(("bench_sweep_throughput.json", res))
 
 
+def version(r: dict) -> str:
+    """A benchmark row's version: its label, and its commit where it was measured at one."""
+    return f"{r['label']} ({r['commit']})" if r.get("commit") else r["label"]
+
+
 def section_kernel() -> str:
     items = [(p.name, json.loads(p.read_text())) for p in sorted(RESULTS.glob("bench_kernel_*.json"))]
     if not items:
@@ -332,19 +337,43 @@ def section_kernel() -> str:
     s += ("One evaluation of kinematics, forces and dynamics: fixed torso, 72 rigid-tendon muscles, 80 "
           "rate-dependent ligaments. Operations: those of the compiled program's entry computation "
           "(fusions, dots, copies and transposes), gathers and scatters anywhere in it. Batch: "
-          f"`simulate_batch` of {items[0][1]['lanes']} impacts of 300 ms, rtol 1e-6. Each row is one "
-          "version of neckjax, measured one right after the other.\n\n")
+          f"`simulate_batch` of {items[0][1]['lanes']} impacts of 300 ms, rtol 1e-6. The model, scenario "
+          "and time are arguments of the compiled evaluation, as in a solve. Each row is one version "
+          "of neckjax, the versions measured one after the other, twice.\n\n")
     rows = []
     for name, r in items:
         v, b = r["vector_field"], r["batch"]
         o, on = v["ops"], v["lanes_ops"]
-        rows.append([f"{r['label']} ({r.get('commit') or '?'})", v["compile_s"], v["eval_us"],
+        rows.append([version(r), v["compile_s"], v["eval_us"],
                      f"{o['entry_ops']} / {o['fusions']} / {o['dots']} / {o['copies']} / {o['gathers'] + o['scatters']}",
                      v["lanes_eval_us"], f"{on['entry_ops']} / {on['fusions']} / {on['dots']}",
                      r["pullback"]["compile_s"], b["compile_s"], b["run_s"], b["ms_per_step"], b["steps_max"]])
     s += table(["version", "compile (s)", "eval, 1 lane (µs)", "ops / fusions / dots / copies / gathers+scatters",
                 f"eval, {items[0][1]['lanes']} lanes (µs)", f"ops / fusions / dots, {items[0][1]['lanes']} lanes",
                 "pullback compile (s)", "batch compile (s)", "batch run (s)", "ms per step", "steps"], rows)
+    prof = [(name, r) for name, r in items if "lanes_profile" in r["vector_field"]]
+    if prof:
+        kinds = list(dict.fromkeys(k for _, r in prof for k in r["vector_field"]["lanes_profile"]["by_kind_us"]))
+        s += (f"\nWhere an evaluation at {prof[0][1]['lanes']} lanes spends its time: a `jax.profiler` trace of "
+              "100 evaluations, the operations (XLA thunks) by kind, in µs per evaluation. Profiling slows each "
+              "operation, so the totals are above the unprofiled evaluation times. This machine's speed "
+              "drifts by up to 2x within minutes, so compare the shares (in brackets) more than the "
+              "times.\n\n")
+        def cell(p, k):
+            us = p["by_kind_us"].get(k, 0.0)
+            return f"{g(us)} ({100 * us / p['total_us']:.0f} %)"
+
+        rows = [[version(r), r["vector_field"]["lanes_eval_us"],
+                 r["vector_field"]["lanes_profile"]["total_us"],
+                 *[cell(r["vector_field"]["lanes_profile"], k) for k in kinds]] for _, r in prof]
+        s += table(["version", "eval, unprofiled (µs)", "profiled total (µs)", *kinds], rows)
+        last = prof[-1][1]
+        s += (f"\nThe dearest operations of {last['label']} (µs per evaluation): "
+              + ", ".join(f"`{k}` {g(v)}" for k, v in last["vector_field"]["lanes_profile"]["dearest_us"].items())
+              + ".\n")
+    notes = dict.fromkeys((r["label"].split(" (")[0], r["note"]) for _, r in items if r.get("note"))
+    if notes:
+        s += "\nVersions:\n\n" + "\n".join(f"- {label}: {note}." for label, note in notes) + "\n"
     return s + "\n" + sources(*items)
 
 

@@ -23,14 +23,26 @@ def sweep_host_devices(argv, environ, cores=None):
     return None if cores < 2 else f"{flags} --xla_force_host_platform_device_count={cores}".strip()
 
 
+COMPILE_LEVEL = "--xla_backend_optimization_level=1"
+
+
+def compile_level(flags: str) -> str:
+    """XLA_FLAGS with LLVM's optimisation level 1 for the compiled programs, unless the user chose one.
+
+    Level 1 compiles the solver programs about a quarter faster than XLA's default (3), and they run
+    as fast (benchmarks/RESULTS.md, the vector field): their time goes to many small operations,
+    which the expensive passes do not speed up."""
+    return flags if "xla_backend_optimization_level" in flags else f"{flags} {COMPILE_LEVEL}".strip()
+
+
 def run(argv) -> None:
     """Run the command line on ``argv`` and exit: ``python -m neckjax`` and the ``neckjax`` script.
 
-    Sets the host-device flag first; it takes effect only if JAX has not started yet.
+    Sets the host-device flag and the compile level first (:func:`compile_level`); they take effect
+    only if JAX has not started yet.
     """
     flags = sweep_host_devices(argv, os.environ)
-    if flags is not None:
-        os.environ["XLA_FLAGS"] = flags
+    os.environ["XLA_FLAGS"] = compile_level(os.environ.get("XLA_FLAGS", "") if flags is None else flags)
     # equinox reads it once, when imported: runtime checks as NaNs (reported as failed runs) keep
     # the programs free of host callbacks, so JAX's persistent cache can store them
     os.environ.setdefault("EQX_ON_ERROR", "nan")

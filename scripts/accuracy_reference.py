@@ -18,7 +18,13 @@ import json
 import time
 from pathlib import Path
 
-import jax
+import os
+
+from neckjax.__main__ import compile_level
+
+os.environ["XLA_FLAGS"] = compile_level(os.environ.get("XLA_FLAGS", ""))  # the commands' compile level
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

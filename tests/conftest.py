@@ -8,9 +8,14 @@ from pathlib import Path
 # end, so that a program compiled twice in a session (in another test process, or after a module's
 # jax.clear_caches) is compiled once. JAX does not store programs with host callbacks, and equinox's
 # runtime checks (diffrax's checks of ts and dt0) are host callbacks unless EQX_ON_ERROR=nan, which
-# the commands set too (neckjax.__main__); it must be set before equinox is imported.
+# the commands set too (neckjax.__main__); it must be set before equinox is imported. The tests
+# compile at the commands' XLA compile level.
 os.environ.setdefault("NECKJAX_COMPILATION_CACHE", "off")
 os.environ.setdefault("EQX_ON_ERROR", "nan")
+# the compile level the commands set (neckjax.__main__.compile_level), before JAX starts
+from neckjax.__main__ import compile_level  # noqa: E402
+
+os.environ["XLA_FLAGS"] = compile_level(os.environ.get("XLA_FLAGS", ""))
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

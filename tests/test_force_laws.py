@@ -117,3 +117,26 @@ def test_external_load_interpolates_and_is_zero_outside():
     np.testing.assert_allclose(external.load_force(0.02, t, f), [0, 0, 0])
     np.testing.assert_allclose(external.load_force(0.06, t, f), [0, 0, 0])
     np.testing.assert_allclose(external.load_force(0.03, t, f), [10.0, 0, 0])
+
+
+def test_external_load_equals_jnp_interp():
+    """The load's interpolation equals jnp.interp per component, to round-off, at random times, at
+    every sample, outside the samples and at repeated sample times (the study pads its loads with
+    copies of the last sample); its derivatives in t and in the samples too."""
+    rng = np.random.default_rng(1)
+    times = np.sort(rng.uniform(0.0, 0.3, 200))
+    times[50] = times[49]
+    times = np.concatenate([times, np.repeat(times[-1:], 4)])
+    forces = rng.normal(size=(len(times), 3))
+    ts = np.concatenate([rng.uniform(-0.05, 0.35, 500), times])
+
+    def interp(t, f):
+        return jnp.stack([jnp.interp(t, times, f[:, k], left=0.0, right=0.0) for k in range(3)], axis=-1)
+
+    ours = jax.vmap(lambda t: external.load_force(t, times, forces))(ts)
+    np.testing.assert_allclose(ours, jax.vmap(lambda t: interp(t, forces))(ts), rtol=0, atol=1e-15)
+    dt = jax.vmap(jax.grad(lambda t: external.load_force(t, times, forces).sum()))(ts)
+    np.testing.assert_allclose(dt, jax.vmap(jax.grad(lambda t: interp(t, forces).sum()))(ts), rtol=1e-12, atol=1e-12)
+    df = jax.grad(lambda f: jax.vmap(lambda t: external.load_force(t, times, f))(ts).sum())(forces)
+    np.testing.assert_allclose(df, jax.grad(lambda f: jax.vmap(lambda t: interp(t, f))(ts).sum())(forces),
+                               rtol=0, atol=1e-13)

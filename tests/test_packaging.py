@@ -182,7 +182,8 @@ def _entry(how: str, argv: list[str]) -> dict:
 @pytest.mark.parametrize("argv", [["study", "--out", "x"], ["simulate", "--example", "posterior_impact", "--out", "y"]])
 def test_console_script_is_python_m_neckjax(argv):
     """The ``neckjax`` script and ``python -m neckjax`` pass the same arguments and set the same
-    host-device flag before JAX starts (one CPU device per core for sweep and study)."""
+    XLA flags before JAX starts (one CPU device per core for sweep and study; the compile level
+    for every command)."""
     script, module = _entry("script", argv), _entry("module", argv)
     assert script == module
     assert script["argv"] == argv
@@ -191,6 +192,15 @@ def test_console_script_is_python_m_neckjax(argv):
     if argv[0] == "study":
         assert script["devices"] == (cores if sharded else 1)
     assert (f"--xla_force_host_platform_device_count={cores}" in script["xla_flags"]) == sharded
+    assert "--xla_backend_optimization_level=1" in script["xla_flags"].split()
+
+
+def test_compile_level_is_kept_when_the_user_chose_one():
+    from neckjax.__main__ import compile_level
+
+    assert compile_level("") == "--xla_backend_optimization_level=1"
+    assert compile_level("--xla_dump_to=x") == "--xla_dump_to=x --xla_backend_optimization_level=1"
+    assert compile_level("--xla_backend_optimization_level=3") == "--xla_backend_optimization_level=3"
 
 
 def test_import_osim_without_path_gives_the_packaged_tables(tmp_path, capsys):

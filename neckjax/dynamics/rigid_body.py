@@ -277,8 +277,10 @@ def solve_spd(M, b):
     def eliminate(k, A):
         r = jax.lax.dynamic_index_in_dim(A, k, 0, keepdims=False)
         r = r / jax.lax.dynamic_index_in_dim(r, k, 0, keepdims=False)  # pivot row, normalised
-        col = jnp.where(rows == k, 0.0, jax.lax.dynamic_index_in_dim(A, k, 1, keepdims=False))
-        return jax.lax.dynamic_update_index_in_dim(A - jnp.outer(col, r), r, k, 0)
+        col = jax.lax.dynamic_index_in_dim(A, k, 1, keepdims=False)
+        # one elementwise operation: the pivot row, the others less their multiple of it (an
+        # update of row k in place would add a copy of A and index checks to every turn)
+        return jnp.where((rows == k)[:, None], r[None, :], A - col[:, None] * r[None, :])
 
     A = jax.lax.fori_loop(0, n, eliminate, jnp.concatenate([M, b[:, None]], axis=1))
     return A[:, n]

@@ -319,18 +319,21 @@ def body_wrenches(model: Model, options: Options, kin: ElementKinematics, forces
     """Wrench (moment about the body origin; force) of every element on every body, (n_bodies, 6)."""
     t = model.topology
     nb = len(t.body_names)
-    W = jnp.zeros((nb, 6), dtype=kin.com.dtype)
+    # every point force of every element, summed into the bodies in one segment sum
+    bodies, points, fs = [tuple(range(nb)), (options.load_body,)], [kin.com, kin.load_point[None]], \
+        [forces.gravity, forces.external[None]]
     if forces.muscle is not None:
         owner = tuple(t.point_muscle[s[0]] for s in t.segments)
         f = K.gather(owner, forces.muscle.total)[:, None] * kin.seg_dir  # pulls point a towards b
-        W = W + K.point_wrenches(kin.o, tuple(t.point_body[s[0]] for s in t.segments), kin.seg_point_a, f, nb)
-        W = W + K.point_wrenches(kin.o, tuple(t.point_body[s[1]] for s in t.segments), kin.seg_point_b, -f, nb)
+        bodies += [tuple(t.point_body[s[0]] for s in t.segments), tuple(t.point_body[s[1]] for s in t.segments)]
+        points += [kin.seg_point_a, kin.seg_point_b]
+        fs += [f, -f]
     if options.ligaments and t.ligament_names:
         f = forces.ligament[:, None] * kin.lig_dir
-        W = W + K.point_wrenches(kin.o, tuple(i for i, _ in t.ligament_bodies), kin.lig_point_1, f, nb)
-        W = W + K.point_wrenches(kin.o, tuple(j for _, j in t.ligament_bodies), kin.lig_point_2, -f, nb)
-    W = W + K.point_wrenches(kin.o, tuple(range(nb)), kin.com, forces.gravity, nb)
-    W = W + K.point_wrenches(kin.o, (options.load_body,), kin.load_point[None], forces.external[None], nb)
+        bodies += [tuple(i for i, _ in t.ligament_bodies), tuple(j for _, j in t.ligament_bodies)]
+        points += [kin.lig_point_1, kin.lig_point_2]
+        fs += [f, -f]
+    W = K.point_wrenches(kin.o, sum(bodies, ()), jnp.concatenate(points), jnp.concatenate(fs), nb)
     if options.bushings and t.bushing_names:
         # couple on body 2 (ground frame): R2 N^T f, and its opposite on body 1 (Simbody LinearBushing)
         i1 = jnp.asarray([i for i, _ in t.bushing_bodies], dtype=jnp.int32)
