@@ -106,7 +106,7 @@ def profile_ops(compiled, *args, n=100) -> dict:
                     continue  # (inside a loop: counted with it)
                 if e.name.startswith("while"):
                     loop_end = e.start_ns + e.duration_ns
-                    kind = "loops (the mass-matrix elimination)"
+                    kind = "while loops"
                 else:
                     kind = op_kind(e.name)
                 kinds[kind] += e.duration_ns / 1e3 / n

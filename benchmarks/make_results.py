@@ -356,7 +356,9 @@ def section_kernel() -> str:
         kinds = list(dict.fromkeys(k for _, r in prof for k in r["vector_field"]["lanes_profile"]["by_kind_us"]))
         s += (f"\nWhere an evaluation at {prof[0][1]['lanes']} lanes spends its time: a `jax.profiler` trace of "
               "100 evaluations, the operations (XLA thunks) by kind, in µs per evaluation. Profiling slows each "
-              "operation, so the totals are above the unprofiled evaluation times. This machine's speed "
+              "operation, so the totals are above the unprofiled evaluation times. While loops: the "
+              "mass-matrix elimination (20 pivots) and, before the changes, the load's binary search. "
+              "This machine's speed "
               "drifts by up to 2x within minutes, so compare the shares (in brackets) more than the "
               "times.\n\n")
         def cell(p, k):
