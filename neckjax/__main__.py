@@ -29,8 +29,8 @@ COMPILE_LEVEL = "--xla_backend_optimization_level=1"
 def compile_level(flags: str) -> str:
     """XLA_FLAGS with LLVM's optimisation level 1 for the compiled programs, unless the user chose one.
 
-    Level 1 compiles the solver programs about a quarter faster than XLA's default (3), and they run
-    as fast (benchmarks/RESULTS.md, the vector field): their time goes to many small operations,
+    Level 1 compiles the solver programs 5-30 % faster than XLA's default (3), and they run as fast
+    or faster (benchmarks/RESULTS.md, the vector field): their time goes to many small operations,
     which the expensive passes do not speed up."""
     return flags if "xla_backend_optimization_level" in flags else f"{flags} {COMPILE_LEVEL}".strip()
 

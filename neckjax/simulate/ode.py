@@ -320,8 +320,9 @@ def body_wrenches(model: Model, options: Options, kin: ElementKinematics, forces
     t = model.topology
     nb = len(t.body_names)
     # every point force of every element, summed into the bodies in one segment sum
-    bodies, points, fs = [tuple(range(nb)), (options.load_body,)], [kin.com, kin.load_point[None]], \
-        [forces.gravity, forces.external[None]]
+    bodies = [tuple(range(nb)), (options.load_body,)]
+    points = [kin.com, kin.load_point[None]]
+    fs = [forces.gravity, forces.external[None]]
     if forces.muscle is not None:
         owner = tuple(t.point_muscle[s[0]] for s in t.segments)
         f = K.gather(owner, forces.muscle.total)[:, None] * kin.seg_dir  # pulls point a towards b
