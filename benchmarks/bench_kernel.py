@@ -12,8 +12,8 @@ float64, the fixed-torso model with 72 rigid-tendon muscles and 80 rate-dependen
   the compiled program's entry computation (fusions, dots, copies, gathers and scatters inside
   fusions), and the mean time of an evaluation (300 calls);
 - a profile of the vmapped vector field (``jax.profiler``, 100 evaluations): the time of its
-  operations (XLA thunks) per evaluation, by kind: the mass-matrix elimination loop, layout copies
-  and transposes, dots, gathers and scatters, other fusions; and the ten dearest operations;
+  operations (XLA thunks) per evaluation, by kind: while loops (the mass-matrix elimination), layout
+  copies and transposes, dots, gathers and scatters, other operations; and the ten dearest;
 - the vector field's reverse-mode pullback: compile time;
 - ``simulate_batch`` of ``--lanes`` impacts (m_rate x 0.5 ... ), 300 ms at rtol 1e-6: compile
   time, run time (a second call), solver steps and time per step.
@@ -77,7 +77,7 @@ def op_kind(name: str) -> str:
     base = name.split(".")[0]
     if "gather" in base or "scatter" in base:
         return "gathers and scatters"
-    if base.startswith(("copy", "transpose")) or base in ("copy_bitcast_fusion", "transpose_copy_fusion"):
+    if base.startswith(("copy", "transpose")):
         return "layout copies and transposes"
     if base.startswith(("dot", "ynn_fusion")):
         return "dots"
@@ -149,9 +149,9 @@ def main(argv=None) -> int:
     vf = lambda y, m, s, t: ode.vector_field(t, y, (m, s, opt))  # noqa: E731
     t = jnp.asarray(t)
     c1, s1 = timed_compile(vf, y0, model, sc, t)
-    stack = lambda x: jax.tree.map(lambda v: jnp.stack([v] * a.lanes), x)  # noqa: E731
-    lane_args = (stack(y0), ode.stack([scale_model(model, {"m_rate": 0.5 + 0.1 * k}) for k in range(a.lanes)]),
-                 stack(sc), t + 1e-4 * jnp.arange(a.lanes))
+    lane_args = (ode.stack([y0] * a.lanes), ode.stack([scale_model(model, {"m_rate": 0.5 + 0.1 * k})
+                                                       for k in range(a.lanes)]),
+                 ode.stack([sc] * a.lanes), t + 1e-4 * jnp.arange(a.lanes))
     cn, sn = timed_compile(jax.vmap(vf), *lane_args)
     res["vector_field"] = {"compile_s": s1, "eval_us": 1e6 * mean_call_s(c1, y0, model, sc, t), "ops": program_ops(c1),
                            "lanes_compile_s": sn, "lanes_eval_us": 1e6 * mean_call_s(cn, *lane_args),
