@@ -16,7 +16,7 @@ import pytest
 from neckjax.cli.commands import main
 from neckjax.fit import targets as T
 from neckjax.fit.optimizer import CHECKPOINT_FILE, FitInterrupted, optimize
-from neckjax.fit.problem import FitSettings, build_problem, objective
+from neckjax.fit.problem import FitSettings, build_problem, factors_of, objective
 from neckjax.model.build import scale_model
 from neckjax.params.resources import PARAMS_DIR, example_path
 
@@ -241,17 +241,19 @@ def test_fit_bad_input(case, tmp_path, capsys):
     assert not out.exists()
 
 
-def write_recovery_files(d, t_end=None):
+def write_recovery_files(d, t_end=None, head=True):
     """A posterior impact simulated with m_rate x0.5 and E_lin:AF x1.3 (the 'measured'
     trajectory, ``d/measured/trajectory.csv``), written by the simulate command, and the same
-    scenario without the factors (``d/scenario.json``); ``t_end``: a shorter impact."""
+    scenario without the factors (``d/scenario.json``); ``t_end``: a shorter impact; ``head=False``:
+    without the head tables (``--no-head``), which a kinematics target does not read."""
     spec = json.loads((example_path("posterior_impact")).read_text())
     if t_end is not None:
         spec["t_end"] = t_end
     (d / "scenario.json").write_text(json.dumps(spec))
     truth = dict(spec, scale={"m_rate": 0.5, "E_lin:AF": 1.3})
     (d / "truth.json").write_text(json.dumps(truth))
-    assert main(["simulate", str(d / "truth.json"), "--out", str(d / "measured"), "--quiet"]) == 0
+    assert main(["simulate", str(d / "truth.json"), "--out", str(d / "measured"), "--quiet",
+                 *([] if head else ["--no-head"])]) == 0
     return d
 
 
@@ -280,25 +282,30 @@ def test_kinematics_gradient_equals_central_differences(t_end, per_key, tmp_path
     exact law's kinks sit at the rest lengths, where the neutral posture puts every element, and
     make the derivative of the discrete solution ill-defined) and a tight tolerance, so that the
     differences are not drowned by the adaptive solver's noise (~rtol / h; h = 2e-4, where the
-    fourth-order truncation error of this C2 loss is ~1e-6)."""
-    d = write_recovery_files(tmp_path, t_end)
+    fourth-order truncation error of this C2 loss is ~1e-6): rtol 1e-10 in the default run
+    (noise ~5e-7; measured gap 4e-7), 1e-12 in the slow one. The differences evaluate the loss
+    with the program build_problem compiled for the initial loss."""
+    d = write_recovery_files(tmp_path, t_end, head=False)
     spec = json.loads((d / "scenario.json").read_text())
     spec["model"]["smooth_ligaments"] = True
-    spec["solver"] = {"rtol": 1e-12, "atol": 1e-14, "max_steps": 200000}
+    tol = 1e-12 if per_key else 1e-10
+    spec["solver"] = {"rtol": tol, "atol": tol / 100, "max_steps": 200000}
     (tmp_path / "scenario_smooth.json").write_text(json.dumps(spec))
     pr = build_problem("kinematics", d / "measured" / "trajectory.csv", ["m_rate", "E_lin:AF", "F0:SCM"],
                        tmp_path / "scenario_smooth.json", log=_quiet)
-    f = objective(pr, FitSettings())
+    settings = FitSettings()
     z0 = jnp.array([0.05, -0.05, 0.02])
-    g = np.asarray(jax.jit(jax.grad(f))(z0))
+    g = np.asarray(jax.jit(jax.grad(objective(pr, settings)))(z0))
     assert np.all(np.abs(g) > 0), g  # every key moves the loss in this window
+    loss_at = jax.jit(pr.loss)
+    model_at = jax.jit(lambda z: scale_model(pr.base, dict(zip(pr.keys, factors_of(z, settings)))))
+    f = lambda z: loss_at(model_at(jnp.asarray(z)))  # noqa: E731
     if per_key:
-        fd = fourth_order_difference(jax.jit(f), z0, 2e-4)
+        fd = fourth_order_difference(f, z0, 2e-4)
         np.testing.assert_allclose(g, fd, rtol=1e-5)
     else:
         v = np.array([0.6, -0.5, 0.62]) / np.linalg.norm([0.6, -0.5, 0.62])
-        fv = jax.jit(lambda s: f(z0 + s[0] * v))
-        fd = fourth_order_difference(fv, np.zeros(1), 2e-4)[0]
+        fd = fourth_order_difference(lambda s: f(z0 + s[0] * v), np.zeros(1), 2e-4)[0]
         print("gradient", g, "directional derivative: reverse mode", g @ v, "differences", fd)
         np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
 
