@@ -44,8 +44,9 @@ def test_head_kinematics_equal_finite_differences_of_the_pose(model, state):
     import jax.numpy as jnp
 
     sc, opt, t, q, u = state
-    qdd = np.asarray(eqx.filter_jit(accelerations)(jnp.asarray(t), State(q=jnp.asarray(q), u=jnp.asarray(u), fiber=jnp.zeros(0)), model, sc,
-                                   opt)[0])
+    # q'' alone: a program of the accelerations without the element outputs compiles in a third of the time
+    qdd_at = eqx.filter_jit(lambda t, y, m, s: accelerations(t, y, m, s, opt)[0])
+    qdd = np.asarray(qdd_at(jnp.asarray(t), State(q=jnp.asarray(q), u=jnp.asarray(u), fiber=jnp.zeros(0)), model, sc))
     out = _samples(model, sc, opt, t, q, u)
     # a random state has q'' of order 1e4-1e5 rad/s^2 (the vertebrae are light): h well below u / q''
     h = 1e-5

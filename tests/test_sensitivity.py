@@ -40,12 +40,12 @@ def test_outputs_are_the_studys_impulse_shares(one_run):
     m, s = _single(st)
     y = np.asarray(jax.jit(lambda m: Se.run_outputs(m, s, st.options, jnp.asarray(st.weights[0]),
                                                    jnp.asarray(st.axes[0]), st.signs[0]))(m))
-    from neckjax.simulate.ode import simulate
+    from neckjax.simulate.ode import simulate_batch
 
-    traj = jax.device_get(simulate(m, s, st.options))
-    batch = jax.tree.map(lambda x: x[None], traj)
-    samples = A.sample_batch(jax.tree.map(lambda x: x[None], m), jax.tree.map(lambda x: x[None], s), batch,
-                             st.options)
+    # the batch of one that setup ran (its programs, compiled once)
+    batch = jax.device_get(simulate_batch(st.models, st.scenarios, st.options, model_batched=True))
+    traj = jax.tree.map(lambda x: x[0], batch)
+    samples = A.sample_batch(st.models, st.scenarios, batch, st.options)
     r = A.analyse_run(np.asarray(traj.ts), jax.tree.map(lambda x: np.asarray(x[0]), samples), st.runs[0],
                       st.base.topology, onset=float(st.runs[0].load_t[0]))
     got = {(c, p): y[i] for i, (c, p) in enumerate(Se.SHARE_OUTPUTS)}

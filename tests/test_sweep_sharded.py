@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from neckjax.__main__ import compile_level
+
 SCRIPT = r'''
 import sys
 import jax
@@ -40,7 +42,9 @@ print("max abs diff", max(float(np.nanmax(np.abs(a[c].to_numpy(float) - b[c].to_
 
 
 def test_sharded_equals_unsharded(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", NECKJAX_COMPILATION_CACHE="off")
+    # the commands' compile level (neckjax.__main__.compile_level), which a script does not set itself
+    env = dict(os.environ, XLA_FLAGS=compile_level("--xla_force_host_platform_device_count=2"),
+               NECKJAX_COMPILATION_CACHE="off")
     tests = Path(__file__).resolve().parent
     r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), str(tests)], env=env, capture_output=True,
                        text=True, timeout=600, cwd=tests.parent)

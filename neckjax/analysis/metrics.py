@@ -171,13 +171,16 @@ def sample(model, scenario, options, t, q, u, fiber):
     return out
 
 
-def sample_batch(models, scenarios, traj, options):
-    """Vmapped _sample over runs x output samples."""
+@eqx.filter_jit
+def _sample_runs(models, scenarios, options, ts, q, u, fiber):
     per_time = jax.vmap(sample, in_axes=(None, None, None, 0, 0, 0, 0))
-    per_run = jax.vmap(per_time, in_axes=(0, 0, None, 0, 0, 0, 0))
-    f = eqx.filter_jit(lambda m, s, ts, q, u, fb: per_run(m, s, options, ts, q, u, fb))
-    return jax.device_get(f(models, scenarios, jnp.asarray(traj.ts), jnp.asarray(traj.q), jnp.asarray(traj.u),
-                            jnp.asarray(traj.fiber)))
+    return jax.vmap(per_time, in_axes=(0, 0, None, 0, 0, 0, 0))(models, scenarios, options, ts, q, u, fiber)
+
+
+def sample_batch(models, scenarios, traj, options):
+    """Vmapped :func:`sample` over runs x output samples (one program per shapes and options)."""
+    return jax.device_get(_sample_runs(models, scenarios, options, jnp.asarray(traj.ts), jnp.asarray(traj.q),
+                                       jnp.asarray(traj.u), jnp.asarray(traj.fiber)))
 
 
 def phases(t, alpha, onset):
