@@ -393,6 +393,14 @@ def stages(t, y: State, model, scenario: Scenario, options: Options):
 def vector_field(t, y: State, args):
     """diffrax's vector field of every variant: ``args = (model, scenario, options)`` (:func:`stages`)."""
     model, scenario, options = args
+    return _derivative(t, y, model, scenario, options)
+
+
+@eqx.filter_jit
+def _derivative(t, y, model, scenario, options):
+    # one jit of its own: a solve traces the vector field three times (diffrax's check of the
+    # term, the first stage, the stage loop) and its pullback twice more; with the same argument
+    # types these reuse one trace. XLA inlines the call, so the compiled program is the same.
     return stages(t, y, model, scenario, options)[0]
 
 
