@@ -151,6 +151,9 @@ def test_replayed_steps_give_the_checkpointed_gradient(model, muscles):
     n = sum(t <= 0.06 for t in spec["load"]["t"])
     spec["load"]["t"], spec["load"]["force"] = spec["load"]["t"][:n], spec["load"]["force"][:n]
     sc, opt, _ = build_scenario(model, spec)
+    # a step budget near the run's needs (~300 steps): diffrax's checkpointed adjoint keeps a
+    # buffer of max_steps states (checkpoints = max_steps), written step by step
+    opt = dataclasses.replace(opt, max_steps=2000)
     keys = ("m_rate", "E_lin:AF", "F0:SCM", "E_toe:CL")
     x = (jnp.zeros(len(keys)), sc.q0, sc.load_force, sc.activation)
 
