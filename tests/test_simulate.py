@@ -110,18 +110,21 @@ def _loss_fn(model, sc, opt, target, keys):
 def test_trajectory_gradients_equal_finite_differences(model, per_key):
     """d loss / d log(factor) for ligament and muscle parameters through an impact: the first
     30 ms of the load (60 ms) along one direction that moves every factor (two solves) in the
-    default tier, 70 ms of it (100 ms) factor by factor (eight solves) in the slow tier."""
+    default tier, 70 ms of it (100 ms) factor by factor (eight solves) in the slow tier. The
+    solver's noise in the differences is ~rtol / h: 1e-7 at rtol 1e-10 (default tier), 1e-8 at
+    1e-11 (slow tier)."""
     spec = json.loads((DATA / "twin" / "rigid_posterior.json").read_text())
     spec["model"]["ligaments"] = True
     spec["t_end"] = 0.1 if per_key else 0.06
     spec["output_dt"] = 0.005
     sc, opt, _ = build_scenario(model, spec)
-    opt = dataclasses.replace(opt, rtol=1e-11, atol=1e-13)
+    tol = 1e-11 if per_key else 1e-10
+    opt = dataclasses.replace(opt, rtol=tol, atol=tol / 100)
     target = simulate(scale_model(model, {"m_rate": 0.7, "E_lin:AF": 1.2, "F0:SCM": 0.9}), sc, opt).q
     keys = ("m_rate", "E_lin:AF", "F0:SCM", "E_toe:CL")
     loss = jax.jit(_loss_fn(model, sc, opt, target, keys))
     x0 = jnp.zeros(len(keys))
-    g = np.asarray(jax.grad(loss)(x0))
+    g = np.asarray(jax.jit(jax.grad(loss))(x0))  # one program (eager, the pullback of a jit is two)
     assert np.all(np.abs(g) > 0), g  # every factor moves the loss
     # h = 1e-3: truncation ~h^2 ~ 1e-6 relative; smaller h meets the adaptive solver's noise
     # (~rtol / h) and kinks of the exact ligament law.
