@@ -25,8 +25,8 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
 def test_score_of_identical_and_shifted_curves():
     """ISO/TS 18571 through the package: a curve against itself rates 1; a copy 20 % too large
     loses magnitude and corridor points but keeps its phase."""
-    t = np.arange(0, 100.5, 0.5)  # 100 ms (1001 samples at the rating's 10 kHz; its time grows as n^2)
-    x = np.sin(np.pi * t / 100) ** 2 * 80
+    t = np.arange(0, 200.5, 0.5)
+    x = np.sin(np.pi * t / 200) ** 2 * 80
     same = score_channel(t, x, x)
     assert all(v == pytest.approx(1.0) for v in same.values())
     big = score_channel(t, x, 1.2 * x)
