@@ -89,9 +89,9 @@ def test_all_outputs_derivatives_equal_central_differences(model):
                               st.signs[0])
 
     ad = np.asarray(jax.jit(jax.jacrev(f))(0.0))
-    fj = jax.jit(f)
     h = 3e-3
-    v = {k: np.asarray(fj(k * h)) for k in (-2, -1, -0.5, 0.5, 1, 2)}
+    steps = (-2, -1, -0.5, 0.5, 1, 2)  # the six solves of the stencils in one batch
+    v = dict(zip(steps, np.asarray(jax.jit(jax.vmap(f))(jnp.asarray(steps) * h))))
 
     def fourth_order(a1, a2, step):  # the stencil at +-step, +-2 step: a1 = step / h, a2 = 2 a1
         return (8 * (v[a1] - v[-a1]) - (v[a2] - v[-a2])) / (12 * step)
