@@ -99,7 +99,7 @@ def test_nbdl_loss_gradient_equals_central_differences(tmp_path):
     80 ms of the volunteer (the reflex without latency), the C1-smooth ligament law and a tight
     tolerance, as in test_fit's kinematics gradient check."""
     from neckjax.fit.problem import FitSettings, build_problem, objective
-    from test_fit import fourth_order_difference
+    from test_fit import fourth_order_difference, initial_loss_program
 
     d = pd.read_csv(SUBJECT)
     short_subject = tmp_path / "PID1636.csv"
@@ -109,12 +109,13 @@ def test_nbdl_loss_gradient_equals_central_differences(tmp_path):
                                 "solver": {"rtol": 1e-12, "atol": 1e-14, "max_steps": 200000}}))
     pr = build_problem("nbdl", [str(short_subject)], ["reflex", "E_lin"], str(scen),
                        channels=["head_y_rot_deg", "head_x_disp_mm", "head_z_disp_mm"], log=lambda *a: None)
-    f = objective(pr, FitSettings())
+    settings = FitSettings()
     z0 = np.array([0.05, -0.05])
-    g = np.asarray(jax.jit(jax.grad(f))(z0))
+    g = np.asarray(jax.jit(jax.grad(objective(pr, settings)))(z0))
     assert np.all(np.abs(g) > 0), g
     v = np.array([0.6, -0.8])
-    fd = fourth_order_difference(jax.jit(lambda s: f(z0 + s[0] * v)), np.zeros(1), 2e-4)[0]
+    f = initial_loss_program(pr, settings)
+    fd = fourth_order_difference(lambda s: f(z0 + s[0] * v), np.zeros(1), 2e-4)[0]
     np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
 
 

@@ -263,6 +263,14 @@ def recovery_files(tmp_path_factory):
     return write_recovery_files(tmp_path_factory.mktemp("recovery"))
 
 
+def initial_loss_program(pr, settings):
+    """The loss of z evaluated with the program build_problem compiled for the initial loss (jax.jit
+    of the same function) on the scaled model: one forward program for the differences."""
+    loss_at = jax.jit(pr.loss)
+    model_at = jax.jit(lambda z: scale_model(pr.base, dict(zip(pr.keys, factors_of(z, settings)))))
+    return lambda z: loss_at(model_at(jnp.asarray(z)))
+
+
 def fourth_order_difference(f, x, h):
     """Central differences of order h^4 along each axis: (-f(x+2h) + 8f(x+h) - 8f(x-h) + f(x-2h)) / 12h."""
     out = []
@@ -297,9 +305,7 @@ def test_kinematics_gradient_equals_central_differences(t_end, per_key, tmp_path
     z0 = jnp.array([0.05, -0.05, 0.02])
     g = np.asarray(jax.jit(jax.grad(objective(pr, settings)))(z0))
     assert np.all(np.abs(g) > 0), g  # every key moves the loss in this window
-    loss_at = jax.jit(pr.loss)
-    model_at = jax.jit(lambda z: scale_model(pr.base, dict(zip(pr.keys, factors_of(z, settings)))))
-    f = lambda z: loss_at(model_at(jnp.asarray(z)))  # noqa: E731
+    f = initial_loss_program(pr, settings)
     if per_key:
         fd = fourth_order_difference(f, z0, 2e-4)
         np.testing.assert_allclose(g, fd, rtol=1e-5)
