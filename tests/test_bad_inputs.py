@@ -410,7 +410,7 @@ def test_run_leaving_coordinate_ranges_is_flagged(tmp_path, monkeypatch, capsys,
 
     monkeypatch.setattr(S, "simulate_batch", fake_batch)
     batch = _scenario(tmp_path, [dict(SCENARIO, name="hard"), dict(SCENARIO, name="soft")])
-    assert main(["simulate", str(batch), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    assert main(["simulate", str(batch), "--out", str(tmp_path / "out"), "--quiet", "--no-head"]) == 0
     err = capsys.readouterr().err
     # its range: the coupler's image of pitch2's [-0.576, 0.838] rad (slope 0.32638 / 1.74533)
     lo, hi = np.array([-0.57595865315799999, 0.83775804095700002]) * 0.32637699999999997 / 1.74533

@@ -19,10 +19,10 @@ def short(**changes):
     return s
 
 
-def run(tmp_path, capsys, spec):
+def run(tmp_path, capsys, spec, *flags):
     path = tmp_path / "scenario.json"
     path.write_text(json.dumps(spec))
-    code = main(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet"])
+    code = main(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet", *flags])
     out, err = capsys.readouterr()
     return code, out, err
 
@@ -35,13 +35,17 @@ def test_single_scenario_writes_trajectory(tmp_path, capsys, model):
     assert list(df.columns) == ["time", *names, *[f"{n}_speed" for n in names]]
     np.testing.assert_allclose(df["time"], np.linspace(0, 0.02, 11))
     assert np.all(np.isfinite(df.values))
+    # the head tables (neckjax.analysis.head), by default: a row per output sample, one of peaks
+    for table, rows in (("head.csv", 11), ("injury.csv", 1)):
+        h = pd.read_csv(tmp_path / "out" / table)
+        assert len(h) == rows and np.all(np.isfinite(h.select_dtypes("number").values)), table
 
 
 def test_batch_writes_one_trajectory_per_run(tmp_path, capsys):
     a = short(name="a")
     b = short(name="b", scale={"m_rate": 0.5, "E_lin:ALL": 1.2, "F0:SCM": 0.8})
     c = short(name="c", model={"muscles": "none", "ligaments": True})
-    code, out, err = run(tmp_path, capsys, [a, b, c])
+    code, out, err = run(tmp_path, capsys, [a, b, c], "--no-head")  # the head tables: test_single_scenario...
     assert code == 0, err
     runs = pd.read_csv(tmp_path / "out" / "runs.csv")
     assert list(runs["name"]) == ["a", "b", "c"]

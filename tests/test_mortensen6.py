@@ -72,8 +72,9 @@ def test_nonlinear_or_chained_couplers_are_rejected():
 
 
 def test_cli_variant_writes_all_coordinates_and_rejects_coupled_ones(tmp_path, cm, capsys):
+    # the OpenSim case at the OpenSim test's tolerances: the command compiles no program of its own
     spec = json.loads((DATA / "mortensen6" / "passive_posterior.json").read_text())
-    spec["t_end"] = 0.01
+    spec["solver"] = {"rtol": 1e-8, "atol": 1e-10}
     path = tmp_path / "s.json"
     path.write_text(json.dumps(spec))
     assert main(["simulate", str(path), "--out", str(tmp_path / "out"), "--variant", "mortensen6", "--quiet"]) == 0

@@ -98,6 +98,66 @@ def test_vmap_equals_loop(model):
         assert not np.allclose(batch.q[k], batch.q[(k + 1) % 3])  # the runs differ
 
 
+KEYS = ("m_rate", "E_lin:AF", "F0:SCM", "E_toe:CL")  # ligament and muscle factors (log-scaled)
+
+
+def _impact_60ms(model, muscles, rtol):
+    """A 60 ms posterior impact with ligaments, the load cut at 60 ms, outputs every 2 ms;
+    a step budget near its needs: diffrax's checkpointed adjoint keeps a buffer of max_steps states
+    (checkpoints = max_steps), written step by step."""
+    spec = json.loads((DATA / "twin" / f"{muscles}_posterior.json").read_text())
+    spec["model"]["ligaments"] = True
+    spec["t_end"], spec["output_dt"] = 0.06, 0.002
+    n = sum(t <= 0.06 for t in spec["load"]["t"])
+    spec["load"]["t"], spec["load"]["force"] = spec["load"]["t"][:n], spec["load"]["force"][:n]
+    sc, opt, _ = build_scenario(model, spec)
+    return sc, dataclasses.replace(opt, rtol=rtol, atol=rtol / 100, max_steps=4000)
+
+
+def _impact_loss(model, sc, opt):
+    """loss(log factors, initial angles, load samples, activations) of a run: the sum of squares of
+    its angles and fibre lengths."""
+    def f(log_f, q0, force, activation):
+        s = eqx.tree_at(lambda s: (s.q0, s.load_force, s.activation), sc, (q0, force, activation))
+        tr = simulate(scale_model(model, dict(zip(KEYS, jnp.exp(log_f)))), s, opt)
+        return jnp.sum(tr.q ** 2) + jnp.sum(tr.fiber ** 2)
+    return f
+
+
+_GRADIENTS = {}
+
+
+def impact_gradient(model, muscles, adjoint):
+    """d loss / d (factors, initial angles, load samples, activations) at rtol 1e-10, once per
+    module: the finite-difference test and the adjoint comparison use the same replay program."""
+    key = (id(model), muscles, adjoint)
+    if key not in _GRADIENTS:
+        sc, opt = _impact_60ms(model, muscles, 1e-10)
+        f = _impact_loss(model, sc, dataclasses.replace(opt, adjoint=adjoint))
+        x = (jnp.zeros(len(KEYS)), sc.q0, sc.load_force, sc.activation)
+        _GRADIENTS[key] = x, jax.device_get(jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))(*x))
+    return _GRADIENTS[key]
+
+
+def test_trajectory_gradients_equal_finite_differences(model):
+    """d loss / d log(factor) for ligament and muscle parameters through an impact (the first 30 ms
+    of the load, 60 ms in all), the default (replay) adjoint, along one direction that moves every
+    factor (two solves). The solver's noise in the differences is ~rtol / h: 1e-7 at rtol 1e-10.
+    The slow tier checks each factor apart over 100 ms at rtol 1e-11."""
+    sc, opt = _impact_60ms(model, "rigid", 1e-10)
+    loss = jax.jit(_impact_loss(model, sc, opt))
+    x, grads = impact_gradient(model, "rigid", "replay")
+    g = np.asarray(grads[0])
+    assert np.all(np.abs(g) > 0), g  # every factor moves the loss
+    # h = 1e-3: truncation ~h^2 ~ 1e-6 relative; smaller h meets the adaptive solver's noise
+    # (~rtol / h) and kinks of the exact ligament law.
+    h = 1e-3
+    v = jnp.array([0.5, -0.4, 0.6, 0.45]) / np.linalg.norm([0.5, -0.4, 0.6, 0.45])
+    fd = float(loss(x[0] + h * v, *x[1:]) - loss(x[0] - h * v, *x[1:])) / (2 * h)
+    print("directional derivative: reverse mode", g @ v, "differences", fd)
+    np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
+
+
 def _loss_fn(model, sc, opt, target, keys):
     def loss(log_f):
         m = scale_model(model, dict(zip(keys, jnp.exp(log_f))))
@@ -106,70 +166,37 @@ def _loss_fn(model, sc, opt, target, keys):
     return loss
 
 
-@pytest.mark.parametrize("per_key", [False, pytest.param(True, marks=pytest.mark.slow)])
-def test_trajectory_gradients_equal_finite_differences(model, per_key):
-    """d loss / d log(factor) for ligament and muscle parameters through an impact: the first
-    30 ms of the load (60 ms) along one direction that moves every factor (two solves) in the
-    default tier, 70 ms of it (100 ms) factor by factor (eight solves) in the slow tier. The
-    solver's noise in the differences is ~rtol / h: 1e-7 at rtol 1e-10 (default tier), 1e-8 at
-    1e-11 (slow tier)."""
+@pytest.mark.slow
+def test_trajectory_gradients_per_factor_equal_finite_differences(model):
+    """d loss / d log(factor) for ligament and muscle parameters through 70 ms of the load (100 ms),
+    factor by factor (eight solves), at rtol 1e-11 (the differences' noise ~1e-8)."""
     spec = json.loads((DATA / "twin" / "rigid_posterior.json").read_text())
     spec["model"]["ligaments"] = True
-    spec["t_end"] = 0.1 if per_key else 0.06
-    spec["output_dt"] = 0.005
+    spec["t_end"], spec["output_dt"] = 0.1, 0.005
     sc, opt, _ = build_scenario(model, spec)
-    tol = 1e-11 if per_key else 1e-10
-    opt = dataclasses.replace(opt, rtol=tol, atol=tol / 100)
+    opt = dataclasses.replace(opt, rtol=1e-11, atol=1e-13)
     target = simulate(scale_model(model, {"m_rate": 0.7, "E_lin:AF": 1.2, "F0:SCM": 0.9}), sc, opt).q
-    keys = ("m_rate", "E_lin:AF", "F0:SCM", "E_toe:CL")
-    loss = jax.jit(_loss_fn(model, sc, opt, target, keys))
-    x0 = jnp.zeros(len(keys))
+    loss = jax.jit(_loss_fn(model, sc, opt, target, KEYS))
+    x0 = jnp.zeros(len(KEYS))
     g = np.asarray(jax.jit(jax.grad(loss))(x0))  # one program (eager, the pullback of a jit is two)
-    assert np.all(np.abs(g) > 0), g  # every factor moves the loss
-    # h = 1e-3: truncation ~h^2 ~ 1e-6 relative; smaller h meets the adaptive solver's noise
-    # (~rtol / h) and kinks of the exact ligament law.
+    assert np.all(np.abs(g) > 0), g
     h = 1e-3
-    if per_key:
-        fd = np.array([(loss(x0.at[i].set(h)) - loss(x0.at[i].set(-h))) / (2 * h) for i in range(len(keys))])
-        print("grad", g, "fd", fd)
-        np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
-    else:
-        v = jnp.array([0.5, -0.4, 0.6, 0.45]) / np.linalg.norm([0.5, -0.4, 0.6, 0.45])
-        fd = float(loss(x0 + h * v) - loss(x0 - h * v)) / (2 * h)
-        print("directional derivative: reverse mode", g @ v, "differences", fd)
-        np.testing.assert_allclose(g @ v, fd, rtol=1e-5)
+    fd = np.array([(loss(x0.at[i].set(h)) - loss(x0.at[i].set(-h))) / (2 * h) for i in range(len(KEYS))])
+    print("grad", g, "fd", fd)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
 
 
 @pytest.mark.parametrize("muscles", ["rigid", pytest.param("compliant", marks=pytest.mark.slow)])
 def test_replayed_steps_give_the_checkpointed_gradient(model, muscles):
     """The default adjoint (``neckjax.simulate.replay``: the accepted steps pulled back one by one) against
     diffrax's RecursiveCheckpointAdjoint: d loss / d (ligament and muscle factors, initial angles,
-    load samples, activations) through a 60 ms impact with ligaments, float64, within 1e-10
-    relative to the largest component (both are the derivative of the same discrete solution;
+    load samples, activations) through a 60 ms impact with ligaments, float64, rtol 1e-10, within
+    1e-10 relative to the largest component (both are the derivative of the same discrete solution;
     measured: a few 1e-15). Compliant tendons also carry the fibre state and its equilibrium
     initial value."""
-    spec = json.loads((DATA / "twin" / f"{muscles}_posterior.json").read_text())
-    spec["model"].update(ligaments=True, bushings=False)
-    spec["t_end"], spec["output_dt"] = 0.06, 0.002
-    n = sum(t <= 0.06 for t in spec["load"]["t"])
-    spec["load"]["t"], spec["load"]["force"] = spec["load"]["t"][:n], spec["load"]["force"][:n]
-    sc, opt, _ = build_scenario(model, spec)
-    # a step budget near the run's needs (~300 steps): diffrax's checkpointed adjoint keeps a
-    # buffer of max_steps states (checkpoints = max_steps), written step by step
-    opt = dataclasses.replace(opt, max_steps=2000)
-    keys = ("m_rate", "E_lin:AF", "F0:SCM", "E_toe:CL")
-    x = (jnp.zeros(len(keys)), sc.q0, sc.load_force, sc.activation)
-
-    def loss(opt):
-        def f(log_f, q0, force, activation):
-            s = eqx.tree_at(lambda s: (s.q0, s.load_force, s.activation), sc, (q0, force, activation))
-            tr = simulate(scale_model(model, dict(zip(keys, jnp.exp(log_f)))), s, opt)
-            return jnp.sum(tr.q ** 2) + 1e-3 * jnp.sum(tr.u ** 2) + jnp.sum(tr.fiber ** 2)
-        return f
-
-    grads = {a: jax.jit(jax.grad(loss(dataclasses.replace(opt, adjoint=a)), argnums=(0, 1, 2, 3)))(*x)
-             for a in ("checkpoint", "replay")}
-    for gc, gr in zip(grads["checkpoint"], grads["replay"]):
+    _, replay = impact_gradient(model, muscles, "replay")
+    _, checkpoint = impact_gradient(model, muscles, "checkpoint")
+    for gc, gr in zip(checkpoint, replay):
         gc, gr = np.asarray(gc), np.asarray(gr)
         assert np.abs(gc).max() > 0
         print(np.abs(gr - gc).max() / np.abs(gc).max())

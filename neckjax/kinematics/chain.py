@@ -33,21 +33,33 @@ def forward_kinematics(model: Model, q: Q) -> tuple[Float[Array, "n_bodies 3 3"]
 
     x_ground = R[b] @ x_body + p[b]. The root (torso) is fixed at the ground origin.
     """
-    J = model.joints
-    dt = J.axis.dtype
-    Rs, ps = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dtype=dt)]
-    for i in range(1, len(model.topology.body_names)):
-        j, par = i - 1, model.topology.parent[i]
-        # ground <- F (joint frame on the parent)
-        R_F = Rs[par] @ J.parent_R[j]
-        p_F = Rs[par] @ J.parent_p[j] + ps[par]
-        # F <- M (joint rotation), M <- body (inverse of the child offset frame)
-        R_M = R_F @ joint_rotation(model, q, j)
-        R_B = R_M @ J.child_R[j].T
-        p_B = p_F - R_B @ J.child_p[j]
-        Rs.append(R_B)
-        ps.append(p_B)
-    return jnp.stack(Rs), jnp.stack(ps)
+    R, p, _, _ = frames_and_axes(model, q)
+    return R, p
+
+
+def tree_doubling(parent: tuple[int, ...]) -> list[np.ndarray]:
+    """Static ancestor indices for :func:`compose_along_tree`: round k holds, for every body, its
+    ancestor 2**k levels up (the root, index 0, once past it). ceil(log2(depth)) rounds."""
+    anc = np.array([max(a, 0) for a in parent], dtype=np.int32)
+    rounds = []
+    while np.any(anc != 0):
+        rounds.append(anc)
+        anc = anc[anc]
+    return rounds
+
+
+def compose_along_tree(parent: tuple[int, ...], R, p):
+    """Ground transforms of every body from its transform relative to its parent.
+
+    ``(R[b], p[b])`` maps body b's frame into its parent's (the root's: the identity, fixed at the
+    ground origin). Pointer doubling: after round k, ``(R[b], p[b])`` maps b into its ancestor
+    2**(k+1) levels up, so a tree of depth d takes ceil(log2(d)) rounds of one batched composition
+    each (3 for the 8 vertebrae and skull), where a loop over bodies takes d small products in turn.
+    """
+    for anc in tree_doubling(parent):
+        Ra = R[anc]
+        R, p = Ra @ R, jnp.einsum("bij,bj->bi", Ra, p) + p[anc]
+    return R, p
 
 
 def body_points(model: Model, q: Q, bodies: tuple[int, ...], local: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
@@ -160,7 +172,8 @@ def frames_and_axes(model: Model, q: Q):
     """Body frames, and the ground-frame axis and centre of every dof, in one pass over the tree.
 
     Every axis rotation of every joint is formed at once (Rodrigues on all joints' axes), and so
-    are their products within each joint; only the product along the tree is a loop over bodies.
+    are their products within each joint; the products along the tree take ceil(log2(depth))
+    batched rounds (:func:`compose_along_tree`).
 
     Returns:
         R (n_bodies, 3, 3), o (n_bodies, 3): as :func:`forward_kinematics`.
@@ -178,23 +191,20 @@ def frames_and_axes(model: Model, q: Q):
     local_axes = jnp.stack([J.axis[:, 0], jnp.einsum("jab,jb->ja", P1, J.axis[:, 1]),
                             jnp.einsum("jab,jb->ja", P2, J.axis[:, 2])], axis=1)  # (n_joints, 3, 3)
     R_MB = P2 @ A[:, 2] @ jnp.swapaxes(J.child_R, 1, 2)  # joint frame F -> body
-    Rs, ps, RF, cs = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dtype=dt)], [], []
-    for i in range(1, len(t.body_names)):
-        j, par = i - 1, t.parent[i]
-        R = Rs[par] @ J.parent_R[j]
-        c = Rs[par] @ J.parent_p[j] + ps[par]
-        R_B = R @ R_MB[j]
-        RF.append(R)
-        cs.append(c)
-        Rs.append(R_B)
-        ps.append(c - R_B @ J.child_p[j])
-    RF, cs = jnp.stack(RF), jnp.stack(cs)
+    # each body relative to its parent (joint j moves body j + 1), then along the tree
+    R_loc = J.parent_R @ R_MB
+    p_loc = J.parent_p - jnp.einsum("jab,jb->ja", R_loc, J.child_p)
+    Rs, ps = compose_along_tree(t.parent, jnp.concatenate([jnp.eye(3, dtype=dt)[None], R_loc]),
+                                jnp.concatenate([jnp.zeros((1, 3), dtype=dt), p_loc]))
+    par = np.asarray(t.parent[1:], dtype=np.int32)
+    RF = Rs[par] @ J.parent_R  # the joint frames F on the parents, ground
+    cs = jnp.einsum("jab,jb->ja", Rs[par], J.parent_p) + ps[par]
     axes = jnp.einsum("jab,jkb->jka", RF, local_axes) * J.slope[..., None]  # (n_joints, 3, 3)
     jk = [(j, k) for j in range(dof.shape[0]) for k in range(3) if dof[j, k] >= 0]
     order = np.argsort([dof[j, k] for j, k in jk])
     jj = np.asarray([jk[m][0] for m in order], dtype=np.int32)
     kk = np.asarray([jk[m][1] for m in order], dtype=np.int32)
-    return jnp.stack(Rs), jnp.stack(ps), axes[jj, kk], cs[jj]
+    return Rs, ps, axes[jj, kk], cs[jj]
 
 
 def body_jacobians(topology, o, W, C):
