@@ -92,3 +92,25 @@ def test_no_retrace_for_new_parameter_values(model, ref):
     lengths(model, ref["q"][0])
     other = eqx.tree_at(lambda m: m.muscles.points, model, model.muscles.points * 1.01)
     lengths(other, ref["q"][1])
+
+
+@pytest.mark.parametrize("parent", [(-1, 0, 1, 2, 3, 4, 5, 6, 7), (-1, 0, 1, 1, 3, 0, 5, 6, 6, 8, 9)])
+def test_composition_along_the_tree_equals_the_loop_over_bodies(parent):
+    """Pointer doubling (compose_along_tree) against the product body by body, parent first, on the
+    model's chain and on a branched tree (random rotations and offsets)."""
+    rng = np.random.default_rng(3)
+    n = len(parent)
+    R = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
+    R[0], p = np.eye(3), rng.normal(size=(n, 3))
+    p[0] = 0.0
+    Rs, ps = [np.eye(3)], [np.zeros(3)]
+    for b in range(1, n):
+        Rs.append(Rs[parent[b]] @ R[b])
+        ps.append(Rs[parent[b]] @ p[b] + ps[parent[b]])
+    Rd, pd = K.compose_along_tree(parent, jnp.asarray(R), jnp.asarray(p))
+    depth = [0] * n
+    for b in range(1, n):
+        depth[b] = depth[parent[b]] + 1
+    assert len(K.tree_doubling(parent)) == int(np.ceil(np.log2(max(depth))))  # 3 rounds for both
+    np.testing.assert_allclose(Rd, np.stack(Rs), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(pd, np.stack(ps), rtol=0, atol=1e-14)
