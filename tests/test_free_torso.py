@@ -16,7 +16,8 @@ from conftest import DATA
 
 from neckjax.cli.commands import main
 from neckjax.dynamics.torso import TORSO_COORDINATES, free_coordinates
-from neckjax.simulate.ode import simulate
+from neckjax.model.build import scale_model
+from neckjax.simulate.ode import simulate_batch, stack
 from neckjax.simulate.scenario import build_scenario
 
 TRAJ_TOL = 1e-4  # rad (and m for the torso translation), every output sample (observed ~5e-9)
@@ -35,7 +36,10 @@ def test_free_torso_equals_opensim(model):
     n = model.topology.n_dof
     sc, opt, _ = build_scenario(model, spec)
     assert opt.free_torso
-    traj = simulate(model, sc, dataclasses.replace(opt, rtol=RTOL, atol=ATOL))
+    # a batch of one, as `simulate` runs it: the command test below uses the same program
+    batch = simulate_batch(stack([scale_model(model, {})]), stack([sc]), dataclasses.replace(opt, rtol=RTOL, atol=ATOL),
+                           model_batched=True)
+    traj = jax.tree.map(lambda x: x[0], batch)
     assert int(traj.result) == 0
     x, v = (np.asarray(a) for a in jax.vmap(free_coordinates)(traj.torso))
     err_q = np.abs(np.asarray(traj.q) - ref["q"][:, :n]).max()
@@ -49,7 +53,7 @@ def test_free_torso_equals_opensim(model):
 
 def test_free_torso_cli_writes_torso_columns(tmp_path):
     spec = _case("free_posterior")
-    spec["t_end"] = 0.01
+    spec["solver"] = {"rtol": RTOL, "atol": ATOL}  # the OpenSim case's program (the test above)
     path = tmp_path / "free.json"
     path.write_text(json.dumps(spec))
     assert main(["simulate", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 0
@@ -59,7 +63,7 @@ def test_free_torso_cli_writes_torso_columns(tmp_path):
     assert list(df.columns[-12:]) == list(TORSO_COORDINATES) + [f"{c}_speed" for c in TORSO_COORDINATES]
     assert df["gndroll"].iloc[0] == pytest.approx(0.1, abs=1e-15)
     assert df["spine_tx_speed"].iloc[0] == pytest.approx(1.5, abs=1e-12)
-    assert df["spine_tx"].iloc[-1] == pytest.approx(0.015, rel=0.05)
+    assert df["spine_tx"][np.isclose(df["time"], 0.01)].item() == pytest.approx(0.015, rel=0.05)
 
 
 @pytest.mark.parametrize("spec, message", [
