@@ -232,7 +232,13 @@ def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None, base_v=Non
     Ic = jnp.einsum("bij,bjk,blk->bil", R, B.inertia, R)  # about the mass centre, ground
     Jw, Jv = J[:, :3], J[:, 3:]
     Jc = Jv + jnp.cross(jnp.swapaxes(Jw, 1, 2), r[:, None, :]).swapaxes(1, 2)  # mass-centre velocity
-    M = jnp.einsum("bik,bij,bjl->kl", Jw, Ic, Jw) + jnp.einsum("b,bik,bil->kl", B.mass, Jc, Jc)
+    # M = sum_b Jw^T Ic Jw + m Jc^T Jc as one product: the stacked Jacobians (angular; mass centre)
+    # and the block-diagonal inertia diag(Ic, m 1)
+    Jcat = jnp.concatenate([Jw, Jc], axis=1)  # (n_bodies, 6, n_dof)
+    z = jnp.zeros_like(Ic)
+    Lam = jnp.concatenate([jnp.concatenate([Ic, z], -1),
+                           jnp.concatenate([z, B.mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
+    M = jnp.einsum("bsk,bsl->kl", Jcat, jnp.einsum("bst,btl->bsl", Lam, Jcat))
     # velocity-product accelerations Jdot u: angular (alpha0) and of each origin (a0)
     wp, vp, op = w[joint_parent], v[joint_parent], o[joint_parent]
     Om = wp + before @ (W * u[:, None])  # angular velocity of the frame each axis is fixed in
@@ -253,7 +259,7 @@ def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None, base_v=Non
         alpha0 = alpha0 + al0 + jnp.cross(om0, w)
         w_in = w + om0
     Nc = jnp.einsum("bij,bj->bi", Ic, alpha0) + jnp.cross(w_in, jnp.einsum("bij,bj->bi", Ic, w_in))
-    bias = jnp.einsum("bik,bi->k", Jw, Nc) + jnp.einsum("bik,bi->k", Jc, B.mass[:, None] * ac0)
+    bias = jnp.einsum("bsk,bs->k", Jcat, jnp.concatenate([Nc, B.mass[:, None] * ac0], -1))
     rhs = tau - bias
     if free is not None:
         f = jnp.asarray(free, dt)

@@ -207,29 +207,33 @@ def element_kinematics(model: Model, scenario: Scenario, options: Options, q, u)
     R, o, W, C = K.frames_and_axes(model, q)
     J = K.body_jacobians(t, o, W, C)
     twist = jnp.einsum("bsk,k->bs", J, u)
-    # muscles: straight segments between path points
-    x, v = K.points_and_velocities(R, o, twist, t.point_body, model.muscles.points)
+    # every body-fixed point at once: the muscles' path points, both ends of each ligament, the
+    # bodies' mass centres and the load point
+    b1 = tuple(i for i, _ in t.ligament_bodies)
+    b2 = tuple(j for _, j in t.ligament_bodies)
+    nl, n_pts, nb = len(t.ligament_names), len(t.point_body), len(t.body_names)
+    lb = options.load_body
+    local = [model.muscles.points] + ([model.ligaments.p1, model.ligaments.p2] if nl else []) + [
+        model.bodies.com, scenario.load_point[None]]
+    xs, vs = K.points_and_velocities(R, o, twist, tuple(t.point_body) + (b1 + b2 if nl else ()) + tuple(range(nb)) + (lb,),
+                                     jnp.concatenate(local))
+    com, load_point = xs[-nb - 1:-1], xs[-1]
+    xs, vs = xs[:-nb - 1], vs[:-nb - 1]
+    x, v = xs[:n_pts], vs[:n_pts]
+    # muscles: straight segments between path points; ligaments: from end 1 to end 2
     a = tuple(s[0] for s in t.segments)
     b = tuple(s[1] for s in t.segments)
     owner = tuple(t.point_muscle[s[0]] for s in t.segments)
     xa, xb = K.gather(a, x), K.gather(b, x)
-    seg_len, seg_dir = _unit(xb - xa)
-    seg_speed = jnp.sum(seg_dir * (K.gather(b, v) - K.gather(a, v)), axis=-1)
+    x1, x2 = xs[n_pts:n_pts + nl], xs[n_pts + nl:]
+    ns = len(a)
+    lengths, dirs = _unit(jnp.concatenate([xb - xa, x2 - x1]))
+    speeds = jnp.sum(dirs * jnp.concatenate([K.gather(b, v) - K.gather(a, v), vs[n_pts + nl:] - vs[n_pts:n_pts + nl]]),
+                     axis=-1)
+    seg_len, seg_dir, seg_speed = lengths[:ns], dirs[:ns], speeds[:ns]
+    lig_len, lig_dir, lig_speed = lengths[ns:], dirs[ns:], speeds[ns:]
     nm = len(t.muscle_names)
-    # ligaments
-    b1 = tuple(i for i, _ in t.ligament_bodies)
-    b2 = tuple(j for _, j in t.ligament_bodies)
-    if t.ligament_names:
-        x1, v1 = K.points_and_velocities(R, o, twist, b1, model.ligaments.p1)
-        x2, v2 = K.points_and_velocities(R, o, twist, b2, model.ligaments.p2)
-        lig_len, lig_dir = _unit(x2 - x1)
-        lig_speed = jnp.sum(lig_dir * (v2 - v1), axis=-1)
-    else:
-        x1 = x2 = lig_dir = jnp.zeros((0, 3), dtype=q.dtype)
-        lig_len = lig_speed = jnp.zeros((0,), dtype=q.dtype)
-    com = jnp.einsum("nij,nj->ni", R, model.bodies.com) + o
-    lb = options.load_body
-    load_point = R[lb] @ scenario.load_point + o[lb]
+    muscle_ls = K.scatter_sum(owner, jnp.stack([seg_len, seg_speed], axis=-1), nm)  # length and speed
     # bushings: deflection of frame 2 in frame 1 and its rate
     if options.bushings and t.bushing_names:
         i1 = jnp.asarray([i for i, _ in t.bushing_bodies], dtype=jnp.int32)
@@ -243,8 +247,7 @@ def element_kinematics(model: Model, scenario: Scenario, options: Options, q, u)
         N = jnp.zeros((0, 3, 3), dtype=q.dtype)
     return ElementKinematics(
         R=R, o=o, J=J, twist=twist, axis=W, center=C,
-        muscle_length=K.scatter_sum(owner, seg_len, nm),
-        muscle_speed=K.scatter_sum(owner, seg_speed, nm),
+        muscle_length=muscle_ls[:, 0], muscle_speed=muscle_ls[:, 1],
         seg_point_a=xa, seg_point_b=xb, seg_dir=seg_dir,
         ligament_length=lig_len, ligament_speed=lig_speed, lig_point_1=x1, lig_point_2=x2, lig_dir=lig_dir,
         com=com, load_point=load_point, bushing_angle=theta, bushing_rate=theta_dot, bushing_N=N)
@@ -334,16 +337,18 @@ def body_wrenches(model: Model, options: Options, kin: ElementKinematics, forces
         bodies += [tuple(i for i, _ in t.ligament_bodies), tuple(j for _, j in t.ligament_bodies)]
         points += [kin.lig_point_1, kin.lig_point_2]
         fs += [f, -f]
-    W = K.point_wrenches(kin.o, sum(bodies, ()), jnp.concatenate(points), jnp.concatenate(fs), nb)
+    bodies = sum(bodies, ())
+    x, f = jnp.concatenate(points), jnp.concatenate(fs)
+    rows = [jnp.concatenate([jnp.cross(x - K.gather(bodies, kin.o), f), f], axis=-1)]
     if options.bushings and t.bushing_names:
         # couple on body 2 (ground frame): R2 N^T f, and its opposite on body 1 (Simbody LinearBushing)
-        i1 = jnp.asarray([i for i, _ in t.bushing_bodies], dtype=jnp.int32)
-        i2 = jnp.asarray([j for _, j in t.bushing_bodies], dtype=jnp.int32)
-        m2 = jnp.einsum("nij,nkj,nk->ni", kin.R[i2], kin.bushing_N, forces.bushing)
+        i1 = tuple(i for i, _ in t.bushing_bodies)
+        i2 = tuple(j for _, j in t.bushing_bodies)
+        m2 = jnp.einsum("nij,nkj,nk->ni", K.gather(i2, kin.R), kin.bushing_N, forces.bushing)
         z = jnp.zeros_like(m2)
-        W = W + jax.ops.segment_sum(jnp.concatenate([m2, z], -1), i2, num_segments=nb)
-        W = W - jax.ops.segment_sum(jnp.concatenate([m2, z], -1), i1, num_segments=nb)
-    return W
+        rows += [jnp.concatenate([m2, z], -1), jnp.concatenate([-m2, z], -1)]
+        bodies = bodies + i2 + i1
+    return K.scatter_sum(bodies, jnp.concatenate(rows), nb)  # every wrench summed into the bodies at once
 
 
 def tree_of(model):
