@@ -339,7 +339,10 @@ def section_kernel() -> str:
           "(fusions, dots, copies and transposes), gathers and scatters anywhere in it. Batch: "
           f"`simulate_batch` of {items[0][1]['lanes']} impacts of 300 ms, rtol 1e-6. The model, scenario "
           "and time are arguments of the compiled evaluation, as in a solve. Each row is one version "
-          "of neckjax, the versions measured one after the other, twice.\n\n")
+          "of neckjax, measured twice: one version after the other, or (rows marked pinned) at the "
+          "same time as the version it is compared with, each process pinned to one of the two cores "
+          "and the cores swapped in the second round, so that both see the machine's speed of the "
+          "moment.\n\n")
     rows = []
     for name, r in items:
         v, b = r["vector_field"], r["batch"]
