@@ -31,10 +31,26 @@ def joint_rotation(model: Model, q: Q, j: int):
 def forward_kinematics(model: Model, q: Q) -> tuple[Float[Array, "n_bodies 3 3"], Float[Array, "n_bodies 3"]]:
     """Rotation ``R[b]`` (body -> ground) and origin ``p[b]`` (ground, m) of every body.
 
-    x_ground = R[b] @ x_body + p[b]. The root (torso) is fixed at the ground origin.
+    x_ground = R[b] @ x_body + p[b]. The root (torso) is fixed at the ground origin. Body by body
+    from the root, as the tables' generators use it (``neckjax.tools.ligament_placement``): the
+    vector field's :func:`frames_and_axes` composes the same frames by pointer doubling, equal to
+    round-off.
     """
-    R, p, _, _ = frames_and_axes(model, q)
-    return R, p
+    J = model.joints
+    dt = J.axis.dtype
+    Rs, ps = [jnp.eye(3, dtype=dt)], [jnp.zeros(3, dtype=dt)]
+    for i in range(1, len(model.topology.body_names)):
+        j, par = i - 1, model.topology.parent[i]
+        # ground <- F (joint frame on the parent)
+        R_F = Rs[par] @ J.parent_R[j]
+        p_F = Rs[par] @ J.parent_p[j] + ps[par]
+        # F <- M (joint rotation), M <- body (inverse of the child offset frame)
+        R_M = R_F @ joint_rotation(model, q, j)
+        R_B = R_M @ J.child_R[j].T
+        p_B = p_F - R_B @ J.child_p[j]
+        Rs.append(R_B)
+        ps.append(p_B)
+    return jnp.stack(Rs), jnp.stack(ps)
 
 
 def tree_doubling(parent: tuple[int, ...]) -> list[np.ndarray]:
