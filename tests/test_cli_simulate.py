@@ -45,7 +45,7 @@ def test_batch_writes_one_trajectory_per_run(tmp_path, capsys):
     a = short(name="a")
     b = short(name="b", scale={"m_rate": 0.5, "E_lin:ALL": 1.2, "F0:SCM": 0.8})
     c = short(name="c", model={"muscles": "none", "ligaments": True})
-    code, out, err = run(tmp_path, capsys, [a, b, c], "--no-head")  # the head tables: test_single_scenario...
+    code, out, err = run(tmp_path, capsys, [a, b, c], "--no-head")  # head tables: checked in the single-run test
     assert code == 0, err
     runs = pd.read_csv(tmp_path / "out" / "runs.csv")
     assert list(runs["name"]) == ["a", "b", "c"]

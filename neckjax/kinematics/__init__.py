@@ -17,6 +17,7 @@ from .chain import (  # noqa: F401
     muscle_lengths_and_speeds,
     muscle_moment_arms,
     path_lengths_from_frames,
+    point_wrench_rows,
     point_wrenches,
     points_and_velocities,
     scatter_sum,

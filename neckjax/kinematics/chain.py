@@ -251,8 +251,13 @@ def points_and_velocities(R, o, twist, bodies: tuple[int, ...], local):
     return r + gather(bodies, o), tw[:, 3:] + jnp.cross(tw[:, :3], r)
 
 
+def point_wrench_rows(o, bodies: tuple[int, ...], x, f):
+    """The wrench (moment about the body origin; force) of each point force ``f`` (N, ground) at
+    ``x`` on ``bodies``, shape (n, 6), before :func:`scatter_sum` adds them into the bodies."""
+    return jnp.concatenate([jnp.cross(x - gather(bodies, o), f), f], axis=-1)
+
+
 def point_wrenches(o, bodies: tuple[int, ...], x, f, n_bodies: int):
     """Sum point forces ``f`` (N, ground) at ``x`` on ``bodies`` into body wrenches (moment about the
     body origin; force), shape (n_bodies, 6)."""
-    m = jnp.cross(x - gather(bodies, o), f)
-    return scatter_sum(bodies, jnp.concatenate([m, f], axis=-1), n_bodies)
+    return scatter_sum(bodies, point_wrench_rows(o, bodies, x, f), n_bodies)

@@ -215,8 +215,8 @@ def element_kinematics(model: Model, scenario: Scenario, options: Options, q, u)
     lb = options.load_body
     local = [model.muscles.points] + ([model.ligaments.p1, model.ligaments.p2] if nl else []) + [
         model.bodies.com, scenario.load_point[None]]
-    xs, vs = K.points_and_velocities(R, o, twist, tuple(t.point_body) + (b1 + b2 if nl else ()) + tuple(range(nb)) + (lb,),
-                                     jnp.concatenate(local))
+    owners = tuple(t.point_body) + (b1 + b2 if nl else ()) + tuple(range(nb)) + (lb,)
+    xs, vs = K.points_and_velocities(R, o, twist, owners, jnp.concatenate(local))
     com, load_point = xs[-nb - 1:-1], xs[-1]
     xs, vs = xs[:-nb - 1], vs[:-nb - 1]
     x, v = xs[:n_pts], vs[:n_pts]
@@ -339,7 +339,7 @@ def body_wrenches(model: Model, options: Options, kin: ElementKinematics, forces
         fs += [f, -f]
     bodies = sum(bodies, ())
     x, f = jnp.concatenate(points), jnp.concatenate(fs)
-    rows = [jnp.concatenate([jnp.cross(x - K.gather(bodies, kin.o), f), f], axis=-1)]
+    rows = [K.point_wrench_rows(kin.o, bodies, x, f)]
     if options.bushings and t.bushing_names:
         # couple on body 2 (ground frame): R2 N^T f, and its opposite on body 1 (Simbody LinearBushing)
         i1 = tuple(i for i, _ in t.bushing_bodies)
