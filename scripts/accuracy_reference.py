@@ -1,7 +1,8 @@
 """The reference of the study's accuracy contract (neckjax.study.accuracy), and a check against it.
 
     python scripts/accuracy_reference.py write [--out tests/data/accuracy/study_dopri8.npz]
-    python scripts/accuracy_reference.py check [--ref ...] [--solver tsit5] [--rtol 1e-6 --atol 1e-8] [--pcoeff 0 --icoeff 1] [--save F]
+    python scripts/accuracy_reference.py check [--ref ...] [--solver tsit5] [--rtol 1e-6 --atol 1e-8] [--pcoeff 0 --icoeff 1]
+        [--load-breakpoints on|off] [--save F]
 
 ``write`` runs the default study (embedded SYNTHETIC cohort, planar runs, rigid tendons) with
 Dopri8 at rtol 1e-10 and writes the compared outputs. ``check`` runs the study with the given
@@ -49,6 +50,8 @@ def main(argv=None):
     for name, typ in (("solver", str), ("rtol", float), ("atol", float), ("pcoeff", float), ("icoeff", float),
                       ("max_steps", int)):
         c.add_argument(f"--{name.replace('_', '-')}", type=typ)
+    c.add_argument("--load-breakpoints", choices=("on", "off"),
+                   help="end steps at the load's sample times (Options.load_breakpoints)")
     c.add_argument("--lanes", type=int)
     c.add_argument("--save", type=Path, help="also write the compared outputs here (.npz)")
     a = p.parse_args(argv)
@@ -65,6 +68,8 @@ def main(argv=None):
         return 0
     kw = {k: getattr(a, k) for k in ("solver", "rtol", "atol", "pcoeff", "icoeff", "max_steps")
           if getattr(a, k) is not None}
+    if a.load_breakpoints:
+        kw["load_breakpoints"] = a.load_breakpoints == "on"
     t0 = time.perf_counter()
     res = run_study(model, cohort, options=study_options(**kw), lanes=a.lanes, log=lambda *x: None)
     wall = time.perf_counter() - t0

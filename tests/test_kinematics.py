@@ -29,8 +29,11 @@ def test_reference_names_match(model, ref):
     assert len(t.coordinate_names) == 20 and len(t.muscle_names) == 72
 
 
-def test_body_transforms_equal_opensim(model, ref):
-    R, p = jax.jit(jax.vmap(K.forward_kinematics, (None, 0)))(model, ref["q"])
+@pytest.mark.parametrize("fk", ["forward_kinematics", "forward_kinematics_by_body"])
+def test_body_transforms_equal_opensim(model, ref, fk):
+    """Both compositions of the frames: by pointer doubling (as the vector field) and body by body
+    (as the tables' generators)."""
+    R, p = jax.jit(jax.vmap(getattr(K, fk), (None, 0)))(model, ref["q"])
     assert np.abs(R - ref["R"]).max() < TOL
     assert np.abs(p - ref["p"]).max() < TOL
 

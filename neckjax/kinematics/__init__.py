@@ -6,6 +6,7 @@ from .chain import (  # noqa: F401
     body_points,
     body_velocities,
     forward_kinematics,
+    forward_kinematics_by_body,
     frames_and_axes,
     gather,
     joint_rotation,

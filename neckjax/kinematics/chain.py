@@ -31,10 +31,17 @@ def joint_rotation(model: Model, q: Q, j: int):
 def forward_kinematics(model: Model, q: Q) -> tuple[Float[Array, "n_bodies 3 3"], Float[Array, "n_bodies 3"]]:
     """Rotation ``R[b]`` (body -> ground) and origin ``p[b]`` (ground, m) of every body.
 
-    x_ground = R[b] @ x_body + p[b]. The root (torso) is fixed at the ground origin. Body by body
-    from the root, as the tables' generators use it (``neckjax.tools.ligament_placement``): the
-    vector field's :func:`frames_and_axes` composes the same frames by pointer doubling, equal to
-    round-off.
+    x_ground = R[b] @ x_body + p[b]. The root (torso) is fixed at the ground origin. The frames of
+    :func:`frames_and_axes` (composed by pointer doubling, as the vector field has them).
+    """
+    R, p, _, _ = frames_and_axes(model, q)
+    return R, p
+
+
+def forward_kinematics_by_body(model: Model, q: Q) -> tuple[Float[Array, "n_bodies 3 3"], Float[Array, "n_bodies 3"]]:
+    """:func:`forward_kinematics` body by body from the root, parent first: the order the tables'
+    generators compose the frames in (``neckjax.tools.ligament_placement``, whose table depends on
+    it at round-off). Equal to :func:`forward_kinematics` to round-off; a larger program.
     """
     J = model.joints
     dt = J.axis.dtype

@@ -61,6 +61,10 @@ class Options:
         rtol, atol: step-size controller tolerances; max_steps: the solver's step budget.
         pcoeff, icoeff: the PID step-size controller's coefficients (diffrax's; the default 0, 1
             is its integral controller).
+        load_breakpoints: end solver steps at the load's sample times (``Scenario.load_t``), where
+            its linear interpolation has kinks (diffrax's ``ClipStepSizeController`` with these
+            ``step_ts``). A step across a kink has an error that its error estimate does not
+            bound; the study's solver needs them (docs/solver.md).
         solver: "tsit5" (default), "bosh3", "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
         dt0: first step (s). Explicit rather than diffrax's estimate, whose trial evaluation put
             NaNs into reverse-mode gradients; 1e-5 s is below this model's stability limit.
@@ -85,6 +89,7 @@ class Options:
     max_steps: int = 30_000
     pcoeff: float = 0.0
     icoeff: float = 1.0
+    load_breakpoints: bool = False
     solver: str = "tsit5"
     dt0: float = 1e-5
     adjoint: str = "replay"
@@ -104,11 +109,17 @@ class Options:
             raise ValueError(f"the step-size controller needs pcoeff >= 0 and icoeff > 0, got {self.pcoeff}, "
                              f"{self.icoeff}")
 
-    def controller(self) -> diffrax.PIDController:
-        """The step-size controller these options select."""
+    def controller(self, scenario: Scenario | None = None) -> diffrax.AbstractAdaptiveStepSizeController:
+        """The step-size controller these options select for ``scenario`` (needed with
+        ``load_breakpoints``: its load's sample times)."""
         import diffrax
 
-        return diffrax.PIDController(rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff)
+        pid = diffrax.PIDController(rtol=self.rtol, atol=self.atol, pcoeff=self.pcoeff, icoeff=self.icoeff)
+        if not self.load_breakpoints:
+            return pid
+        if scenario is None:
+            raise ValueError("load_breakpoints: the controller needs the scenario (its load's sample times)")
+        return diffrax.ClipStepSizeController(pid, step_ts=scenario.load_t)
 
 
 class State(eqx.Module):
@@ -452,7 +463,7 @@ def _diffeqsolve(model: Model, scenario: Scenario, saveat: diffrax.SaveAt, optio
     return diffrax.diffeqsolve(
         diffrax.ODETerm(vector_field), make_solver(options.solver), t0=scenario.ts[0], t1=scenario.ts[-1],
         dt0=options.dt0, y0=y0, args=(model, scenario, options), saveat=saveat,
-        stepsize_controller=options.controller(),
+        stepsize_controller=options.controller(scenario),
         max_steps=options.max_steps, throw=False,
         # Reverse mode through diffrax's own adjoint stores every step (checkpoints = max_steps):
         # recomputing the forward pass from sparse checkpoints rounds differently, flips

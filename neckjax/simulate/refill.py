@@ -7,7 +7,7 @@ finishes its run (t1 reached or the step budget spent) its outputs are written a
 next run of the queue. Work is then wasted only at the end of the queue, when lanes run dry.
 
 Every numerical part is diffrax's: the solver's ``init`` / ``step`` and dense interpolation, the
-PID controller's ``init`` / ``adapt_step_size``, the same bookkeeping as diffrax's loop
+step-size controller's ``init`` / ``adapt_step_size``, the same bookkeeping as diffrax's loop
 (``diffrax._integrate.loop``: NaN errors made infinite, t1 clipping within 100 ulp, outputs at
 ``ts`` interpolated inside each accepted step). Only the loop around them is written here,
 because diffrax's own loop cannot hand a lane a new run. A run's arithmetic is that of one lane
@@ -62,7 +62,6 @@ def integrate_queue(models, scenarios, options: Options, lanes: int, ts, n_run=N
     lanes = int(lanes)  # fixed, even with fewer runs: the width shapes the arithmetic
     n_run = n if n_run is None else n_run
     solver = make_solver(options.solver)
-    controller = options.controller()
     term = diffrax.ODETerm(vector_field)
     m_arr, m_static = eqx.partition(models, eqx.is_array)
     s_arr, s_static = eqx.partition(scenarios, eqx.is_array)
@@ -80,7 +79,8 @@ def integrate_queue(models, scenarios, options: Options, lanes: int, ts, n_run=N
     def start(m, s) -> _Lane:
         args = args_of(m, s)
         y0 = initial_state(args[0], options, args[1])
-        tnext, cstate = controller.init(term, t0, t1, y0, options.dt0, args, solver.func, error_order)
+        tnext, cstate = options.controller(args[1]).init(term, t0, t1, y0, options.dt0, args, solver.func,
+                                                         error_order)
         tnext = jnp.minimum(tnext, t1)
         sstate = solver.init(term, t0, tnext, y0, args)
         return _Lane(y=y0, tprev=t0, tnext=jnp.asarray(tnext, dtype), solver_state=sstate,
@@ -91,7 +91,8 @@ def integrate_queue(models, scenarios, options: Options, lanes: int, ts, n_run=N
         y, y_error, dense_info, sstate, _ = solver.step(term, lane.tprev, lane.tnext, lane.y, args,
                                                         lane.solver_state, False)
         y_error = jax.tree.map(lambda x: jnp.where(jnp.isnan(x), jnp.inf, x), y_error)
-        keep, tprev, tnext, _, cstate, _ = controller.adapt_step_size(
+        # the controller keeps its step times (load_breakpoints) in its state, not in itself
+        keep, tprev, tnext, _, cstate, _ = options.controller(args[1]).adapt_step_size(
             lane.tprev, lane.tnext, lane.y, y, args, y_error, error_order, lane.controller_state)
         tprev = jnp.minimum(tprev, t1)
         tnext = jnp.where(tnext > t1_floor, jnp.where(keep, t1, tprev + 0.5 * (t1 - tprev)), tnext)

@@ -2,8 +2,8 @@
 
 A solver, step-size controller, tolerance, precision or formulation may be neckjax's default when
 the study it runs meets :data:`CONTRACT` against the reference: the 60 runs of the default study
-integrated with Dopri8 at rtol 1e-10 (``scripts/accuracy_reference.py`` writes it). The outputs
-compared are
+integrated with Dopri8 at rtol 1e-10, its steps ending at the load's sample times
+(``scripts/accuracy_reference.py`` writes it). The outputs compared are
 
 - every coordinate of every run at every output sample (1 ms), in rad;
 - every impulse share (acceleration and deceleration phases, every contributor), in percentage
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 CONTRACT = {"trajectory_rad": 1e-4, "share_points": 0.2, "peak_relative": 1e-3}
-REFERENCE_OPTIONS = {"solver": "dopri8", "rtol": 1e-10, "atol": 1e-12, "max_steps": 400_000}
+REFERENCE_OPTIONS = {"solver": "dopri8", "rtol": 1e-10, "atol": 1e-12, "max_steps": 400_000, "load_breakpoints": True}
 PEAK_SIGNALS = ("angle_rad", "angular_velocity_rad_s", "angular_acceleration_rad_s2", "linear_acceleration_m_s2")
 
 

@@ -34,7 +34,7 @@ FOOTBALL_CONDITIONS = ("football_extension", "football_lateral")
 # takes as many solver steps in total as neckjax's general default (rtol 1e-6, integral
 # controller; more on the mild runs, fewer on the football ones), whose trajectories miss the
 # contract in 9 runs (docs/solver.md).
-STUDY_SOLVER = {"rtol": 5e-8, "atol": 5e-10, "pcoeff": 0.4, "icoeff": 0.3}
+STUDY_SOLVER = {"rtol": 5e-8, "atol": 5e-10, "pcoeff": 0.4, "icoeff": 0.3, "load_breakpoints": True}
 
 
 def study_options(muscles: str = "rigid", **kw) -> Options:

@@ -146,7 +146,7 @@ def _neutral_transforms(params_dir=None):
     tables["ligaments"] = pd.DataFrame(columns=list(io.SCHEMAS["ligaments"]))
     with jax.enable_x64(True):
         mdl = model.build_model(tables, dtype=jnp.float64)
-        R, p = kinematics.forward_kinematics(mdl, jnp.zeros(mdl.topology.n_dof, dtype=jnp.float64))
+        R, p = kinematics.forward_kinematics_by_body(mdl, jnp.zeros(mdl.topology.n_dof, dtype=jnp.float64))
     names = mdl.topology.body_names
     t1c7 = np.asarray(mdl.joints.parent_p[names.index("cerv7") - 1], float)  # joint on the torso
     return {b: (np.asarray(R[i], float), np.asarray(p[i], float)) for i, b in enumerate(names)}, t1c7

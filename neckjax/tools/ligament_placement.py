@@ -80,7 +80,7 @@ def plot_ligaments(model, geometry_dir: str | Path, path: str | Path) -> None:
     t = model.topology
     with jax.enable_x64(model.joints.axis.dtype == np.float64):
         q = jnp.zeros(t.n_dof, dtype=model.joints.axis.dtype)
-        R, p = (np.asarray(a, float) for a in kinematics.forward_kinematics(model, q))
+        R, p = (np.asarray(a, float) for a in kinematics.forward_kinematics_by_body(model, q))
         x1 = np.asarray(kinematics.body_points(model, q, tuple(b for b, _ in t.ligament_bodies), model.ligaments.p1))
         x2 = np.asarray(kinematics.body_points(model, q, tuple(b for _, b in t.ligament_bodies), model.ligaments.p2))
     lo, hi = np.minimum(x1, x2).min(0) - 12 * MM, np.maximum(x1, x2).max(0) + 12 * MM
