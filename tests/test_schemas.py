@@ -107,7 +107,7 @@ SCENARIO_ERRORS = [
     ({"solver": {"max_steps": 10.5}}, "solver.max_steps: must be an integer, got 10.5"),
     ({"solver": {"rtol": 0}}, "solver.rtol: must be positive, got 0"),
     ({"solver": {"tol": 1e-6}}, "solver.tol: unknown field; fields: name, rtol, atol, max_steps, pcoeff, icoeff"),
-    ({"solver": 3}, "solver: must be a solver name or an object {name, rtol, atol, max_steps, pcoeff, icoeff}, got 3"),
+    ({"solver": 3}, "solver: must be a solver name or an object {name, rtol, atol, max_steps, pcoeff, icoeff, load_breakpoints}, got 3"),
     ({"torso": {"t": [0.0], "jerk": [[0, 0, 0]]}}, "torso.jerk: unknown field; fields: t, acceleration"),
     ({"torso": {"rotation": [[0, 0, 0]]}}, "torso.t: a required field is missing"),
     ({"torso": {"t": [0.0], "units": {"angle": "grad"}}},

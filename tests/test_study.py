@@ -262,9 +262,8 @@ def _share_table(res):
 
 
 def _rounding_check(model, cohort, base, variants=("rtol 1e-8", "2 lanes")):
-    """Shares of ``base`` (the study's solver, 8 lanes) against the integral controller at rtol
-    1e-8 (8 lanes) and against 2 lanes (the study's solver): the largest move per condition, in
-    percentage points."""
+    """Shares of ``base`` (the study's solver, 8 lanes) against rtol 1e-8 (8 lanes) and against 2
+    lanes (the study's solver): the largest move per condition, in percentage points."""
     from neckjax.simulate.ode import Options
 
     ref = _share_table(base)
@@ -312,7 +311,7 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
     """The accuracy contract (neckjax.study.accuracy): the study's solver (STUDY_SOLVER) against
     Dopri8 at rtol 1e-10 on the first subject's six runs: every coordinate within 1e-4 rad at
     every 1 ms sample, every impulse share within 0.2 percentage points, every peak head kinematic
-    within 1e-3 relative (measured on all 60 runs: 5.6e-5 rad, 0.0032 points, 4.6e-5)."""
+    within 1e-3 relative (measured on all 60 runs: 3.3e-6 rad, 1.6e-5 points, 5.9e-6)."""
     _, res = one_subject
     assert len(res["runs"]) == 6
     _meets_contract(res)
@@ -321,7 +320,7 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
 @pytest.mark.slow  # uses the whole default study (shared with the tests above)
 def test_default_study_meets_the_accuracy_contract(whole_study):
     """Must show: all 60 runs of the default study (neckjax.study.STUDY_SOLVER) meet the whole
-    contract (measured: 5.6e-5 rad, 0.0032 points, 4.6e-5 relative; docs/solver.md)."""
+    contract (measured: 3.3e-6 rad, 1.6e-5 points, 5.9e-6 relative; docs/solver.md)."""
     assert len(whole_study["runs"]) == 60
     _meets_contract(whole_study)
 

@@ -100,11 +100,14 @@ def test_rows_equal_direct_runs(model, tmp_path):
 
 
 def test_solver_spec_reaches_the_options(model):
-    spec = small_spec(solver={"name": "bosh3", "pcoeff": 0.4, "icoeff": 0.3, "rtol": 1e-5})
+    spec = small_spec(solver={"name": "bosh3", "pcoeff": 0.2, "icoeff": 0.5, "rtol": 1e-5, "load_breakpoints": False})
     opt = W_plan.make_plan(model, spec, log=lambda *a: None).options
-    assert (opt.solver, opt.pcoeff, opt.icoeff, opt.rtol) == ("bosh3", 0.4, 0.3, 1e-5)
+    assert (opt.solver, opt.pcoeff, opt.icoeff, opt.rtol, opt.load_breakpoints) == ("bosh3", 0.2, 0.5, 1e-5, False)
     c = opt.controller()
-    assert (c.pcoeff, c.icoeff, c.rtol, c.atol) == (0.4, 0.3, 1e-5, opt.atol)
+    assert (c.pcoeff, c.icoeff, c.rtol, c.atol) == (0.2, 0.5, 1e-5, opt.atol)
+    with_breaks = dataclasses.replace(opt, load_breakpoints=True)
+    with pytest.raises(ValueError, match="load's sample times"):
+        with_breaks.controller()
 
 
 def test_cast_to_float32(model):

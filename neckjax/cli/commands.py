@@ -233,14 +233,9 @@ def _cmd_study(args) -> int:
         model = scale_model(model, calibration_scale(args.calibration, log))
     if args.scale:  # on top of the calibration's
         model = scale_model(model, parse_scale(args.scale))
-    solver = {}
-    if args.precision == "float32":  # the study's rtol 5e-8 is below float32's resolution
-        from ..simulate.ode import Options
-
-        solver = {k: getattr(Options, k) for k in ("rtol", "atol", "pcoeff", "icoeff")}
-        log(f"float32: the general solver tolerances (rtol {Options.rtol:g}); the study's accuracy contract "
-            "holds for float64 only")
-    opts = study_options(args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e, **solver)
+    if args.precision == "float32":
+        log("float32: the study's accuracy contract is measured for float64 only")
+    opts = study_options(args.muscles, log_base=10.0 if args.log_base == "10" else __import__("math").e)
     try:
         results = run_study(model, cohort, opts, strength_reference=args.strength_reference, log=log,
                             moment_arms=args.moment_arms, planar=args.out_of_plane == "locked")

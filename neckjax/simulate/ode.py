@@ -59,12 +59,12 @@ class Options:
         load_body: index of the body the external load acts on.
         free_torso: the torso is a free body (6 DOF) instead of fixed to ground.
         rtol, atol: step-size controller tolerances; max_steps: the solver's step budget.
-        pcoeff, icoeff: the PID step-size controller's coefficients (diffrax's; the default 0, 1
-            is its integral controller).
+        pcoeff, icoeff: the PID step-size controller's coefficients (diffrax's): the default 0.4,
+            0.3 is a PI controller; 0, 1 is its integral controller.
         load_breakpoints: end solver steps at the load's sample times (``Scenario.load_t``), where
             its linear interpolation has kinks (diffrax's ``ClipStepSizeController`` with these
-            ``step_ts``). A step across a kink has an error that its error estimate does not
-            bound; the study's solver needs them (docs/solver.md).
+            ``step_ts``; default on). A step across a kink has an error that its error estimate
+            does not bound (docs/solver.md).
         solver: "tsit5" (default), "bosh3", "dopri5", "dopri8" or "kvaerno5" (implicit); see README.
         dt0: first step (s). Explicit rather than diffrax's estimate, whose trial evaluation put
             NaNs into reverse-mode gradients; 1e-5 s is below this model's stability limit.
@@ -87,9 +87,9 @@ class Options:
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 30_000
-    pcoeff: float = 0.0
-    icoeff: float = 1.0
-    load_breakpoints: bool = False
+    pcoeff: float = 0.4
+    icoeff: float = 0.3
+    load_breakpoints: bool = True
     solver: str = "tsit5"
     dt0: float = 1e-5
     adjoint: str = "replay"

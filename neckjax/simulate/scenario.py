@@ -45,7 +45,7 @@ def read_scenarios(path: str | Path) -> tuple[list[dict], bool]:
 
 def solver_options(solver, where: str) -> dict:
     """``Options`` fields of a spec's ``solver`` (a name, or an object of name, rtol, atol, max_steps,
-    pcoeff, icoeff; :class:`neckjax.simulate.schemas.Solver`)."""
+    pcoeff, icoeff, load_breakpoints; :class:`neckjax.simulate.schemas.Solver`)."""
     from ..core.schemas import validate
     from .schemas import SOLVER
 

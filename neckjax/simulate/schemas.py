@@ -62,12 +62,14 @@ class Solver(Schema):
     rtol: Positive = Field(None, description="Relative tolerance of the step-size controller (default 1e-6).")
     atol: Positive = Field(None, description="Absolute tolerance of the step-size controller (default 1e-8).")
     max_steps: PositiveInt = Field(None, description="The solver's step budget (default 30000).")
-    pcoeff: NonNegative = Field(None, description="The PID controller's proportional coefficient (default 0, "
-                                "diffrax's integral controller).")
-    icoeff: Positive = Field(None, description="The PID controller's integral coefficient (default 1).")
+    pcoeff: NonNegative = Field(None, description="The PID controller's proportional coefficient (default 0.4, "
+                                "a PI controller; 0 with icoeff 1 is diffrax's integral controller).")
+    icoeff: Positive = Field(None, description="The PID controller's integral coefficient (default 0.3).")
+    load_breakpoints: bool = Field(None, description="End solver steps at the load's sample times, where its "
+                                   "linear interpolation has kinks (default true).")
 
 
-SolverSpec = either("a solver name or an object {name, rtol, atol, max_steps, pcoeff, icoeff}",
+SolverSpec = either("a solver name or an object {name, rtol, atol, max_steps, pcoeff, icoeff, load_breakpoints}",
                     str=SolverName, dict=Solver)
 
 
@@ -106,7 +108,7 @@ class Scenario(TopLevel):
     t_end: Positive = Field(0.3, description="End of the simulated window (s), a whole multiple of output_dt.")
     output_dt: Positive = Field(0.001, description="Output sample interval (s), at most t_end.")
     solver: SolverSpec = Field(None, description="The solver: a name, or an object {name, rtol, atol, "
-                               "max_steps, pcoeff, icoeff}.")
+                               "max_steps, pcoeff, icoeff, load_breakpoints}.")
     torso: TorsoSpec = Field(None, description="A prescribed torso motion (needs model.torso \"fixed\"). Without "
                              "it the torso is fixed.")
 

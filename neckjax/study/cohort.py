@@ -89,6 +89,9 @@ def _muscle_generalized_forces(model: Model, q, activation):
     return r * mf.active[:, None], r * mf.passive[:, None]
 
 
+_muscle_generalized_forces_program = eqx.filter_jit(_muscle_generalized_forces)  # (as _forward_kinematics)
+
+
 def isometric_strength(model: Model, plane: str) -> dict:
     """Isometric strength in sagittal ``"flexion"`` or coronal ``"lateral"`` flexion (to the right).
 
@@ -111,11 +114,11 @@ def isometric_strength(model: Model, plane: str) -> dict:
     k = t.coordinate_index(coord)
     j = t.joint_names.index("auxt1jnt")
     slope = float(model.joints.slope[j, list(t.axis_dof[j]).index(k)])
-    act, _ = _muscle_generalized_forces(model, q0, jnp.ones(len(t.muscle_names), dtype=dt))
+    act, _ = _muscle_generalized_forces_program(model, q0, jnp.ones(len(t.muscle_names), dtype=dt))
     moment = np.asarray(act)[:, k] / slope  # N m about the joint axis, per muscle
     # flexion is a negative rotation about z (pitch2 > 0 extends); right lateral flexion is +x
     use = moment < 0 if plane == "flexion" else moment > 0
-    R, p = K.forward_kinematics(model, q0)
+    R, p = _forward_kinematics(model, q0)
     centre = R[0] @ model.joints.parent_R[j] @ jnp.zeros(3) + model.joints.parent_p[j]
     skull = t.body_index("skull")
     lever = float((R[skull] @ model.bodies.com[skull] + p[skull] - centre)[1])

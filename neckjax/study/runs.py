@@ -29,12 +29,10 @@ FOOTBALL = {"peak_N": 2000.0, "duration_s": 0.015}
 MILD_CONDITIONS = ("extension_relaxed", "extension_cocontracted", "lateral_relaxed", "lateral_cocontracted")
 FOOTBALL_CONDITIONS = ("football_extension", "football_lateral")
 
-# The study's solver settings: Tsit5 with a PI step-size controller at rtol 5e-8. The cheapest
-# setting measured that meets the accuracy contract (neckjax.study.accuracy) on all 60 runs; it
-# takes as many solver steps in total as neckjax's general default (rtol 1e-6, integral
-# controller; more on the mild runs, fewer on the football ones), whose trajectories miss the
-# contract in 9 runs (docs/solver.md).
-STUDY_SOLVER = {"rtol": 5e-8, "atol": 5e-10, "pcoeff": 0.4, "icoeff": 0.3, "load_breakpoints": True}
+# The study's solver settings: neckjax's general default, Tsit5 with a PI step-size controller at
+# rtol 1e-6, its steps ending at the load's sample times. It meets the accuracy contract
+# (neckjax.study.accuracy) on all 60 runs with a thirtyfold margin (docs/solver.md).
+STUDY_SOLVER = {"rtol": 1e-6, "atol": 1e-8, "pcoeff": 0.4, "icoeff": 0.3, "load_breakpoints": True}
 
 
 def study_options(muscles: str = "rigid", **kw) -> Options:

@@ -72,7 +72,7 @@ class SweepSpec(TopLevel):
                              "the last key varying fastest) or {\"list\": [{key: factor}, ...]}; absent: one "
                              "point, no scaling.")
     solver: SolverSpec = Field(None, description="As in scenarios: a name, or an object {name, rtol, atol, "
-                               "max_steps, pcoeff, icoeff}.")
+                               "max_steps, pcoeff, icoeff, load_breakpoints}.")
     chunk: either("a positive integer or \"auto\"", number=PositiveInt, str=Literal["auto"]) = Field(
         "auto", description="Impacts per compiled call, a multiple of the number of devices (\"auto\": up to 64, "
         "fewer when XLA's memory analysis says the call would not fit in half the free memory).")
