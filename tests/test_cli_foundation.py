@@ -4,6 +4,7 @@ import json
 import shutil
 import warnings
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -86,14 +87,15 @@ def test_pose_analysis(tmp_path, capsys, model):
     q[:, names.index("yaw2")] = 0.0
     u = np.zeros_like(q)
     u[:, names.index("pitch2")] = 1.5
-    L, V = K.muscle_lengths_and_speeds(model, q[3], u[3])
+    # one program, not operation by operation
+    L, V, Ll, com, r = jax.jit(lambda x, v: (*K.muscle_lengths_and_speeds(model, x, v), K.ligament_lengths(model, x),
+                                             K.skull_com(model, x), K.muscle_moment_arms(model, x)))(q[3], u[3])
     np.testing.assert_allclose(res.loc[3, [f"{m}_length" for m in t.muscle_names]].values.astype(float), L, rtol=0, atol=1e-15)
     np.testing.assert_allclose(res.loc[3, [f"{m}_speed" for m in t.muscle_names]].values.astype(float), V, rtol=0, atol=1e-15)
     np.testing.assert_allclose(res.loc[3, [f"{x}_length" for x in t.ligament_names]].values.astype(float),
-                               K.ligament_lengths(model, q[3]), rtol=0, atol=1e-15)
+                               Ll, rtol=0, atol=1e-15)
     np.testing.assert_allclose(res.loc[3, ["skull_com_x", "skull_com_y", "skull_com_z"]].values.astype(float),
-                               K.skull_com(model, q[3]), rtol=0, atol=1e-15)
-    r = K.muscle_moment_arms(model, q[3])
+                               com, rtol=0, atol=1e-15)
     np.testing.assert_allclose(res.loc[3, "stern_mast_moment_arm_aux1jnt_r3"], r[t.muscle_index("stern_mast"), -1], atol=1e-15)
 
 

@@ -66,8 +66,8 @@ def passive_case(model):
 def test_reference_lengths_equal_neckjax(case):
     _, (_, _, _, scaled, ref) = case
     assert tuple(ref["coordinates"]) == scaled.topology.coordinate_names
-    lig = np.asarray(jax.vmap(lambda q: K.ligament_lengths(scaled, q))(ref["poses"]))
-    mus = np.asarray(jax.vmap(lambda q: K.muscle_lengths(scaled, q))(ref["poses"]))
+    lig, mus = map(np.asarray, jax.jit(jax.vmap(lambda q: (K.ligament_lengths(scaled, q), K.muscle_lengths(scaled, q))))(
+        ref["poses"]))
     print(f"max |l - l_opensim|: ligaments {np.abs(lig - ref['ligament_length']).max():.1e} m, "
           f"muscles {np.abs(mus - ref['muscle_length']).max():.1e} m")
     np.testing.assert_allclose(lig, ref["ligament_length"], rtol=0, atol=LENGTH_TOL)

@@ -127,12 +127,13 @@ def test_fsu_moment_is_tension_times_length_derivative(model, tmp_path):
     p.write_text("unit,coordinate,rotation_deg,moment_Nm\nC5C4,aux5jnt_r3,8,1.0\nC2C0,aux1jnt_r3,-15,-1.0\n"
                  "C2C0,yaw1,12,1.0\n")
     tg = T.read_fsu_target(p, model)
-    M = np.asarray(T.fsu_moments(model, tg))
+    M = np.asarray(jax.jit(lambda m: T.fsu_moments(m, tg))(model))
     L = model.ligaments
+    lengths = jax.jit(lambda x: ligament_lengths(model, x))  # one program, not operation by operation
     for k in range(3):
         e = np.eye(model.topology.n_dof)[tg.coordinate[k]]
         th, h = tg.rotation[k], 1e-6
-        lp, lm, l0 = (np.asarray(ligament_lengths(model, jnp.asarray(e * x))) for x in (th + h, th - h, th))
+        lp, lm, l0 = (np.asarray(lengths(jnp.asarray(e * x))) for x in (th + h, th - h, th))
         F = np.asarray(T.force_length(l0, L.rest_length, L.area, L.toe_strain, L.E_toe, L.E_lin))
         want = np.sum(tg.elements[k] * F * (lp - lm) / (2 * h))
         assert abs(M[k] - want) <= 1e-7 * abs(want) + 1e-12, (k, M[k], want)

@@ -133,10 +133,11 @@ def test_external_load_equals_jnp_interp():
     def interp(t, f):
         return jnp.stack([jnp.interp(t, times, f[:, k], left=0.0, right=0.0) for k in range(3)], axis=-1)
 
-    ours = jax.vmap(lambda t: external.load_force(t, times, forces))(ts)
-    np.testing.assert_allclose(ours, jax.vmap(lambda t: interp(t, forces))(ts), rtol=0, atol=1e-15)
-    dt = jax.vmap(jax.grad(lambda t: external.load_force(t, times, forces).sum()))(ts)
-    np.testing.assert_allclose(dt, jax.vmap(jax.grad(lambda t: interp(t, forces).sum()))(ts), rtol=1e-12, atol=1e-12)
-    df = jax.grad(lambda f: jax.vmap(lambda t: external.load_force(t, times, f))(ts).sum())(forces)
-    np.testing.assert_allclose(df, jax.grad(lambda f: jax.vmap(lambda t: interp(t, f))(ts).sum())(forces),
+    ours = jax.jit(jax.vmap(lambda t: external.load_force(t, times, forces)))(ts)  # compiled, as in a solve
+    np.testing.assert_allclose(ours, jax.jit(jax.vmap(lambda t: interp(t, forces)))(ts), rtol=0, atol=1e-15)
+    dt = jax.jit(jax.vmap(jax.grad(lambda t: external.load_force(t, times, forces).sum())))(ts)
+    np.testing.assert_allclose(dt, jax.jit(jax.vmap(jax.grad(lambda t: interp(t, forces).sum())))(ts), rtol=1e-12,
+                               atol=1e-12)
+    df = jax.jit(jax.grad(lambda f: jax.vmap(lambda t: external.load_force(t, times, f))(ts).sum()))(forces)
+    np.testing.assert_allclose(df, jax.jit(jax.grad(lambda f: jax.vmap(lambda t: interp(t, f))(ts).sum()))(forces),
                                rtol=0, atol=1e-13)

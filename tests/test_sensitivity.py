@@ -63,7 +63,8 @@ def test_all_outputs_derivatives_equal_central_differences(model):
     C2-smooth law, rtol 1e-12; fourth-order differences, h = 3e-3 (h / 2 where marked). The peak
     angular acceleration, set by the load, has derivative 0 both ways.
 
-    Measured (reverse mode; differences at h, at h / 2):
+    Measured with the integral controller, steps crossing the load's samples (reverse mode;
+    differences at h, at h / 2):
 
     - the acceleration-phase passive-muscle share: 5.4763366e-5; 5.4763339e-5, 5.4763379e-5
       (within 5e-7 relative: small, but far above the differences' noise);

@@ -53,6 +53,41 @@ def test_trajectories_equal_opensim(model, group):
             assert np.abs(ref["q"] - ref["q_quasi_static"]).max() > 1e-2
 
 
+def test_load_breakpoints_end_steps_at_the_load_samples():
+    """Options.load_breakpoints, analytic: y' = F(t), F a load linear between 40 random samples.
+    With the breakpoints every sample time inside the window ends a step, so each step sees one
+    linear piece, which Tsit5 integrates exactly: y(t1) equals the trapezoid integral of the
+    samples to round-off. Without them steps cross the samples and y(t1) is off by more."""
+    import types
+
+    import diffrax
+
+    from neckjax.forces import external
+    from neckjax.simulate.ode import Options
+
+    rng = np.random.default_rng(2)
+    times = np.concatenate([[0.0], np.sort(rng.uniform(0.001, 0.099, 40)), [0.1]])
+    forces = np.zeros((len(times), 3))
+    forces[:, 0] = rng.normal(size=len(times))
+    scenario = types.SimpleNamespace(load_t=jnp.asarray(times))
+    term = diffrax.ODETerm(lambda t, y, args: external.load_force(t, times, forces)[0])
+
+    @eqx.filter_jit
+    def solve(controller):
+        return diffrax.diffeqsolve(term, diffrax.Tsit5(), 0.0, 0.1, 1e-3, jnp.asarray(0.0), max_steps=2000,
+                                   stepsize_controller=controller, saveat=diffrax.SaveAt(steps=True))
+
+    exact = np.trapezoid(forces[:, 0], times)
+    on = solve(Options().controller(scenario))
+    off = solve(Options(load_breakpoints=False).controller())
+    ends_on, ends_off = (np.asarray(x.ts)[np.isfinite(x.ts)] for x in (on, off))
+    assert np.isin(times[1:-1], ends_on).all()
+    assert not np.isin(times[1:-1], ends_off).all()
+    err_on, err_off = (abs(float(np.asarray(x.ys)[np.isfinite(x.ts)][-1]) - exact) for x in (on, off))
+    print(f"|y(t1) - exact|: {err_on:.1e} with breakpoints, {err_off:.1e} without")
+    assert err_on < 1e-15 and err_off > 1e3 * err_on
+
+
 def test_energy_is_conserved_for_an_undamped_passive_chain(model):
     undamped = eqx.tree_at(lambda m: m.bushings.damping, model, jnp.zeros_like(model.bushings.damping))
     spec = {"model": {"muscles": "none", "ligaments": False, "bushings": True},
@@ -66,8 +101,7 @@ def test_energy_is_conserved_for_an_undamped_passive_chain(model):
     def energy(q, u):
         return D.kinetic_energy(undamped, q, u) + F.potential_energy(undamped, q, bushings=True)
 
-    E = jax.vmap(energy)(traj.q, traj.u)
-    KE = jax.vmap(lambda q, u: D.kinetic_energy(undamped, q, u))(traj.q, traj.u)
+    E, KE = jax.jit(jax.vmap(lambda q, u: (energy(q, u), D.kinetic_energy(undamped, q, u))))(traj.q, traj.u)
     drift = np.abs(np.asarray(E - E[0])).max()
     print(f"energy drift {drift:.2e} J; |E0| {abs(float(E[0])):.3f} J; max KE {float(KE.max()):.3f} J")
     assert drift / abs(float(E[0])) < 1e-8

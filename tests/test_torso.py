@@ -179,5 +179,5 @@ def test_base_motion_gradients_equal_finite_differences():
         R, vb, ab = base_motion(m, 0.07)
         return jnp.concatenate([R.ravel(), vb, ab])
 
-    check_grads(f, (motion.x, motion.v, motion.a, motion.point), order=1, modes=("fwd", "rev"), eps=1e-6,
-                atol=1e-6, rtol=1e-6)
+    check_grads(jax.jit(f), (motion.x, motion.v, motion.a, motion.point), order=1, modes=("fwd", "rev"), eps=1e-6,
+                atol=1e-6, rtol=1e-6)  # compiled, not operation by operation
