@@ -122,7 +122,9 @@ def section_study() -> str:
         sv = res["solver"]
         s += (f"OpenSim 4.6 serially (exported subject models, rate-dependent ligaments, rigid tendons) against "
               f"neckjax with the study's solver ({sv['name']}, PI controller pcoeff {g(sv['pcoeff'])} icoeff "
-              f"{g(sv['icoeff'])}, rtol {g(sv['rtol'])}), {g(res['t_end_s'] * 1000)} ms runs. Per-core "
+              f"{g(sv['icoeff'])}, rtol {g(sv['rtol'])}"
+              f"{', steps ending at the load samples' if sv.get('load_breakpoints') else ''}), "
+              f"{g(res['t_end_s'] * 1000)} ms runs. Per-core "
               f"ratio: OpenSim's serial time / (neckjax's time × {cores} cores).\n\n")
         s += table(["what", "OpenSim serial (s)", "neckjax (s)", "per-core ratio"], rows)
         if "gradient" in nj:
