@@ -111,7 +111,7 @@ def test_free_torso_stages_gradients_equal_finite_differences():
     rng = np.random.default_rng(6)
     state = T.free_initial_state(jnp.asarray(rng.normal(size=6) * 0.3), jnp.asarray(rng.normal(size=6)))
     # each function compiled (its derivatives too), not run operation by operation
-    check_grads(jax.jit(lambda s, a: T.free_derivative(s, a)), (state, jnp.asarray(rng.normal(size=6))), order=1,
+    check_grads(jax.jit(T.free_derivative), (state, jnp.asarray(rng.normal(size=6))), order=1,
                 modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)
     check_grads(jax.jit(lambda s: jnp.concatenate([c for c in T.free_coordinates(s)])), (state,), order=1,
                 modes=("fwd", "rev"), eps=1e-6, atol=1e-6, rtol=1e-6)

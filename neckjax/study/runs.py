@@ -32,7 +32,7 @@ FOOTBALL_CONDITIONS = ("football_extension", "football_lateral")
 # The study's solver settings: neckjax's general default, Tsit5 with a PI step-size controller at
 # rtol 1e-6, its steps ending at the load's sample times. It meets the accuracy contract
 # (neckjax.study.accuracy) on all 60 runs with a thirtyfold margin (docs/solver.md).
-STUDY_SOLVER = {"rtol": 1e-6, "atol": 1e-8, "pcoeff": 0.4, "icoeff": 0.3, "load_breakpoints": True}
+STUDY_SOLVER = {k: getattr(Options, k) for k in ("rtol", "atol", "pcoeff", "icoeff", "load_breakpoints")}
 
 
 def study_options(muscles: str = "rigid", **kw) -> Options:
