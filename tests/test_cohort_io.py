@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from neckjax.analysis.metrics import WINDOW_S
 from neckjax.params.cohort_io import CONDITIONS, Cohort, default_cohort_dir, read_cohort
 from neckjax.params.tables import PARAMS_DIR, read_table
 from neckjax.tools import synthetic_cohort as sc
@@ -136,6 +137,11 @@ def test_generator_reproduces_the_committed_cohort(regenerated):
             b = pd.read_csv(out / rel, comment="#")
             assert list(a.columns) == list(b.columns), rel
             num = a.select_dtypes("number").columns
+            if rel.startswith("forces/"):
+                # the study reads the rig force up to its window's end; later the rig's rebounds
+                # make the force depend on the ODE solver's rounding (CPU, SciPy; cohorts/README.md)
+                assert a["time_s"].equals(b["time_s"]), rel
+                a, b = a[a["time_s"] <= WINDOW_S[1]], b[b["time_s"] <= WINDOW_S[1]]
             assert np.allclose(a[num], b[num], atol=2e-3), rel
             assert a.drop(columns=num).equals(b.drop(columns=num)), rel
         else:
