@@ -8,14 +8,20 @@ from pathlib import Path
 # end, so that a program compiled twice in a session (in another test process, or after a module's
 # jax.clear_caches) is compiled once. JAX does not store programs with host callbacks, and equinox's
 # runtime checks (diffrax's checks of ts and dt0) are host callbacks unless EQX_ON_ERROR=nan, which
-# the commands set too (neckjax.__main__); it must be set before equinox is imported. The tests
-# compile at the commands' XLA compile level.
+# the commands set too (neckjax.__main__); it must be set before equinox is imported.
 os.environ.setdefault("NECKJAX_COMPILATION_CACHE", "off")
 os.environ.setdefault("EQX_ON_ERROR", "nan")
-# the compile level the commands set (neckjax.__main__.compile_level), before JAX starts
+# The tests compile at the commands' XLA compile level (neckjax.__main__.compile_level), with XLA's
+# CPU fusion emitters off (its older loop emitters), before JAX starts; the test processes' command
+# subprocesses inherit both. Backend compilation is most of the default run's time: the emitters
+# off compile a solver program about 35 % faster, and the default run took 307 s instead of 408 s
+# on the 2-core development machine. The programs run up to 15 % slower that way (the study's 40
+# mild impacts, 2 devices), so the commands keep XLA's default emitters; results agree to round-off.
 from neckjax.__main__ import compile_level  # noqa: E402
 
-os.environ["XLA_FLAGS"] = compile_level(os.environ.get("XLA_FLAGS", ""))
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+_flags = compile_level(os.environ.get("XLA_FLAGS", ""))
+os.environ["XLA_FLAGS"] = _flags if "xla_cpu_use_fusion_emitters" in _flags else f"{_flags} {TEST_XLA_FLAGS}"
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

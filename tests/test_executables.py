@@ -10,6 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import TEST_XLA_FLAGS
 
 from neckjax.core.executables import Prefetch, compile_cached
 
@@ -78,7 +79,7 @@ def test_repeated_sweep_command_loads_its_program(tmp_path):
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps(SPEC))
     env = dict(os.environ, NECKJAX_COMPILATION_CACHE=str(tmp_path / "cache"),
-               XLA_FLAGS="--xla_force_host_platform_device_count=1")
+               XLA_FLAGS=f"--xla_force_host_platform_device_count=1 {TEST_XLA_FLAGS}")
     repo = Path(__file__).resolve().parent.parent
     for out in ("a", "b"):
         r = subprocess.run([sys.executable, "-m", "neckjax", "sweep", str(spec), "--out", str(tmp_path / out)],
@@ -136,7 +137,7 @@ else:
 def _step(tmp_path, mode):
     script = tmp_path / "step.py"
     script.write_text(STEP)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count=1 {TEST_XLA_FLAGS}")
     env.pop("NECKJAX_COMPILATION_CACHE", None)  # the script sets JAX's cache itself; the tests' "off" would stop the store
     r = subprocess.run([sys.executable, str(script), str(tmp_path / "cache"), mode], env=env, capture_output=True,
                        text=True, timeout=300)

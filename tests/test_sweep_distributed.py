@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 from neckjax.sweep import run as W
 
@@ -26,7 +27,7 @@ def _free_port():
 def test_two_processes_equal_one(model, tmp_path):
     spec = small_spec(chunk=4, lanes=2)
     (tmp_path / "spec.json").write_text(json.dumps(spec))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", NECKJAX_COMPILATION_CACHE="off")
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count=1 {TEST_XLA_FLAGS}", NECKJAX_COMPILATION_CACHE="off")
     addr = f"127.0.0.1:{_free_port()}"
     procs = [subprocess.Popen([sys.executable, "-m", "neckjax", "sweep", str(tmp_path / "spec.json"), "--out",
                                str(tmp_path / "dist"), "--coordinator", addr, "--num-processes", "2",

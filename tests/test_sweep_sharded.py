@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from conftest import TEST_XLA_FLAGS
+
 from neckjax.__main__ import compile_level
 
 SCRIPT = r'''
@@ -42,8 +44,9 @@ print("max abs diff", max(float(np.nanmax(np.abs(a[c].to_numpy(float) - b[c].to_
 
 
 def test_sharded_equals_unsharded(tmp_path):
-    # the commands' compile level (neckjax.__main__.compile_level), which a script does not set itself
-    env = dict(os.environ, XLA_FLAGS=compile_level("--xla_force_host_platform_device_count=2"),
+    # the commands' compile level (neckjax.__main__.compile_level), which a script does not set
+    # itself, and the tests' emitters (conftest.py)
+    env = dict(os.environ, XLA_FLAGS=compile_level(f"--xla_force_host_platform_device_count=2 {TEST_XLA_FLAGS}"),
                NECKJAX_COMPILATION_CACHE="off")
     tests = Path(__file__).resolve().parent
     r = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), str(tests)], env=env, capture_output=True,
