@@ -38,9 +38,10 @@ def test_mass_matrix_equals_opensim(model, ref):
 
 
 def test_bias_and_gravity_forces_equal_opensim(model, ref):
-    C = jax.jit(jax.vmap(lambda m, q, u: D.bias_forces(m, q, u, gravity=False), (None, 0, 0)))(model, ref["q"], ref["u"])
-    G = jax.jit(jax.vmap(F.gravity_generalized_forces, (None, 0)))(model, ref["q"])
-    Cg = jax.jit(jax.vmap(D.bias_forces, (None, 0, 0)))(model, ref["q"], ref["u"])
+    def forces(m, q, u):
+        return D.bias_forces(m, q, u, gravity=False), F.gravity_generalized_forces(m, q), D.bias_forces(m, q, u)
+
+    C, G, Cg = jax.jit(jax.vmap(forces, (None, 0, 0)))(model, ref["q"], ref["u"])  # one program
     for k in range(len(C)):
         assert rel_err(C[k], ref["C"][k]) < REL
         assert rel_err(G[k], ref["G"][k]) < REL

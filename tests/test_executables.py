@@ -10,6 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from conftest import TEST_XLA_FLAGS
 
 from neckjax.core.executables import Prefetch, compile_cached
@@ -73,6 +74,7 @@ SPEC = {"scenarios": [{"name": "posterior", "model": {"muscles": "none", "ligame
         "scale": {"list": [{"E_lin": 1.0}, {"E_lin": 0.5}]}, "chunk": 2, "lanes": 2}
 
 
+@pytest.mark.slow  # two `sweep` commands end to end, in subprocesses (~20 s)
 def test_repeated_sweep_command_loads_its_program(tmp_path):
     """The second `python -m neckjax sweep` with the same spec loads the stored program and writes the
     same table, byte for byte."""

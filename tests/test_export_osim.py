@@ -175,15 +175,19 @@ def test_rate_ligament_expression_is_the_law(model):
     strain = np.concatenate([np.linspace(-0.05, 0.6, 27), [0.0, 1e-9]])
     speed = np.concatenate([np.linspace(-0.2, 2.0, 23), QUASI_STATIC_RATE * np.array([1.0, 1.0 + 1e-9, 0.999, 1.5])])
     worst = 0.0
+    col = {n: v[:, None, None] for n, v in arr.items()}  # element, strain, speed
+    d_all = col["rest_length"] * (1.0 + strain[None, :, None])
     for base in (math.e, 10.0):
+        want_all = np.asarray(ligament_force(d_all, speed[None, None, :], col["rest_length"], col["area"],
+                                             col["toe_strain"], col["E_toe"], col["E_lin"], col["m_rate"],
+                                             log_base=base))
         for k in range(len(arr["rest_length"])):
             law = {n: float(v[k]) for n, v in arr.items()}
             expr = rate_ligament_expression(**law, log_base=base)
             assert set(expr) <= set("0123456789.e+-*/()dotmaxlg,") and "**" not in expr, expr
-            d = law["rest_length"] * (1.0 + strain[:, None])
-            want = np.asarray(ligament_force(d, speed[None, :], law["rest_length"], law["area"], law["toe_strain"],
-                                             law["E_toe"], law["E_lin"], law["m_rate"], log_base=base))
-            got = np.vectorize(lambda dd, v: eval(expr, {"__builtins__": {}},  # noqa: S307 - our own expression
+            code = compile(expr, "<expression>", "eval")
+            d, want = d_all[k], want_all[k]
+            got = np.vectorize(lambda dd, v: eval(code, {"__builtins__": {}},  # noqa: S307 - our own expression
                                                   {"max": max, "log": math.log, "d": dd, "ddot": v}))(d, speed[None, :])
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
             worst = max(worst, float(np.abs(got - want).max()))

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from conftest import TEST_XLA_FLAGS
 
 from neckjax.__main__ import compile_level
@@ -43,6 +44,7 @@ print("max abs diff", max(float(np.nanmax(np.abs(a[c].to_numpy(float) - b[c].to_
 '''
 
 
+@pytest.mark.slow  # two sweeps compiled and run in a subprocess with two devices (~25 s)
 def test_sharded_equals_unsharded(tmp_path):
     # the commands' compile level (neckjax.__main__.compile_level), which a script does not set
     # itself, and the tests' emitters (conftest.py)
