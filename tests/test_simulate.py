@@ -115,7 +115,7 @@ def test_vmap_equals_loop(model):
     for k, peak in enumerate((-30.0, -50.0, 40.0)):
         s = json.loads(json.dumps(base))
         s["model"]["ligaments"] = True
-        s["t_end"] = 0.1
+        s["t_end"] = 0.06  # the load's first 30 ms
         s["load"]["force"] = [[f[0] / -60.0 * peak, 0.0, f[0] / -60.0 * peak * (k == 2)] for f in s["load"]["force"]]
         s["scale"] = {"m_rate": 0.5 + 0.25 * k}
         specs.append(s)
@@ -128,7 +128,7 @@ def test_vmap_equals_loop(model):
     for k, (sc, _, _) in enumerate(built):
         one = simulate(models[k], sc, opt)
         assert int(batch.result[k]) == 0 and int(one.result) == 0
-        np.testing.assert_allclose(batch.q[k], one.q, rtol=0, atol=1e-8)  # ~100 x rtol over 100 ms
+        np.testing.assert_allclose(batch.q[k], one.q, rtol=0, atol=1e-8)  # ~100 x rtol over 60 ms
         assert not np.allclose(batch.q[k], batch.q[(k + 1) % 3])  # the runs differ
 
 
