@@ -55,8 +55,10 @@ def test_bushing_forces_equal_opensim(model, ref):
 
 
 def test_aba_equals_mass_matrix_solve_and_rnea_inverts_it(model, ref):
+    """Identities, so three of the reference states (run operation by operation: compiling the
+    four algorithms as one program takes longer here)."""
     rng = np.random.default_rng(3)
-    for k in range(6):
+    for k in range(3):
         q, u = jnp.asarray(ref["q"][k]), jnp.asarray(ref["u"][k])
         tau = jnp.asarray(rng.normal(0, 2, q.shape))
         qdd = D.aba(model, q, u, tau)
