@@ -370,7 +370,7 @@ def _cmd_export_osim(args) -> int:
     try:  # after the checks of the arguments, which need no OpenSim
         import opensim  # noqa: F401
     except ImportError:
-        raise CommandError("export-osim needs OpenSim: pip install -e '.[opensim]'") from None
+        raise CommandError("export-osim needs OpenSim: pip install 'neckjax[opensim]'") from None
     if args.subject is not None:
         from ..params.cohort_io import read_cohort
         from ..study.cohort import subject_model

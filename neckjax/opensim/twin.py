@@ -1,6 +1,6 @@
 """The OpenSim twin: the same model variant built in OpenSim 4.6, for cross-checks.
 
-Needs the ``opensim`` extra (``pip install -e ".[opensim]"``); neckjax never imports it at run
+Needs the ``opensim`` extra (``pip install "neckjax[opensim]"``); neckjax never imports it at run
 time. The twin follows DESIGN.md, "Checking against OpenSim": the source .osim with its
 couplers removed, ``pitch1 roll1 aux1jnt_r1 aux1jnt_r2`` (and the ground joint) locked at 0,
 the masses and inertias of the chosen bodies table set, coordinate clamping off.
@@ -22,7 +22,7 @@ def opensim_module():
     try:
         import opensim
     except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("the OpenSim twin needs the opensim extra: pip install -e '.[opensim]'") from e
+        raise ImportError("the OpenSim twin needs the opensim extra: pip install 'neckjax[opensim]'") from e
     opensim.Logger.setLevelString("error")
     return opensim
 
