@@ -1,6 +1,6 @@
 """The vector field's cost: compilation, operations and evaluation time, and a 300 ms batch.
 
-    python benchmarks/bench_kernel.py --label NAME [--lanes 8]
+    python benchmarks/bench_kernel.py --label NAME [--lanes 8] [--note TEXT]
 
 For the neckjax that ``import neckjax`` finds (run it once per version to compare, one right
 after the other on the same machine: this machine's speed drifts by up to 2x over an hour),
@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import re
 import subprocess
 import tempfile
@@ -128,6 +129,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--label", required=True, help="names the results file, e.g. a commit")
     p.add_argument("--lanes", type=int, default=8)
+    p.add_argument("--note", default=None, help="what the version is, for RESULTS.md's list of versions")
     a = p.parse_args(argv)
     model = neckjax.load_model()
     spec = json.loads(CASE.read_text())
@@ -137,7 +139,9 @@ def main(argv=None) -> int:
     y0 = ode.State(q=y0.q, u=y0.u + 0.1, fiber=y0.fiber, torso=y0.torso)
     t = 0.04  # during the load
     res = {"label": a.label, "lanes": a.lanes, "date": datetime.now(timezone.utc).isoformat(timespec="minutes"),
-           "machine": machine()}
+           "machine": machine(), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    if a.note:
+        res["note"] = a.note
     try:
         res["commit"] = subprocess.run(["git", "-C", str(Path(neckjax.__file__).parent), "rev-parse", "--short",
                                         "HEAD"], capture_output=True, text=True).stdout.strip() or None
