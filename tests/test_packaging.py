@@ -101,6 +101,8 @@ def test_pyproject_metadata():
     meta = tomllib.loads((REPO / "pyproject.toml").read_text())
     p = meta["project"]
     assert p["scripts"] == {"neckjax": "neckjax.__main__:console_main"}
+    assert p["license"] == "MIT" and "LICENSE" in p["license-files"]  # an SPDX expression
+    assert (REPO / "LICENSE").read_text().startswith("MIT License")
     deps = {re.split(r"[<>=!~ \[]", d, maxsplit=1)[0]: d for d in p["dependencies"]}
     assert deps["numpy"].startswith("numpy>=2")  # np.trapezoid
     assert "docs" in p["optional-dependencies"] and "test" in p["optional-dependencies"]
@@ -261,3 +263,4 @@ def test_wheel_holds_the_package_data_and_not_the_gpl_curves(tmp_path):
     assert shipped <= names, sorted(shipped - names)[:5]
     assert "neckjax/forces/__init__.py" in names and "neckjax/params/resources.py" in names
     assert not [n for n in names if "mattucci2012" in n or n.startswith("data/")]
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)  # neckjax's own licence
