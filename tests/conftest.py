@@ -15,8 +15,9 @@ os.environ.setdefault("EQX_ON_ERROR", "nan")
 # CPU fusion emitters off (its older loop emitters), before JAX starts; the test processes' command
 # subprocesses inherit both. Backend compilation is most of the default run's time: the emitters
 # off compile a solver program about 35 % faster, and the default run took 307 s instead of 408 s
-# on the 2-core development machine. The programs run up to 15 % slower that way (the study's 40
-# mild impacts, 2 devices), so the commands keep XLA's default emitters; results agree to round-off.
+# on the 2-core development machine. The programs run up to 20 % slower that way (a 300 ms batch;
+# benchmarks/RESULTS.md, the vector field), so the commands keep XLA's default emitters; results
+# agree to round-off.
 from neckjax.__main__ import compile_level  # noqa: E402
 
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
