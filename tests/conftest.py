@@ -14,7 +14,7 @@ os.environ.setdefault("EQX_ON_ERROR", "nan")
 # The tests compile at the commands' XLA compile level (neckjax.__main__.compile_level), with XLA's
 # CPU fusion emitters off (its older loop emitters), before JAX starts; the test processes' command
 # subprocesses inherit both. Backend compilation is most of the default run's time: the emitters
-# off compile a solver program about 35 % faster, and the default run took 307 s instead of 408 s
+# off compile a solver program about 35 % faster, which takes about a quarter off the default run
 # on the 2-core development machine. The programs run up to 20 % slower that way (a 300 ms batch;
 # benchmarks/RESULTS.md, the vector field), so the commands keep XLA's default emitters; results
 # agree to round-off.

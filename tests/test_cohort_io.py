@@ -29,8 +29,13 @@ def regenerated(tmp_path_factory):
     seed = json.loads((default_cohort_dir() / "cohort.json").read_text())["generator"]["seed"]
     out = tmp_path_factory.mktemp("regen") / "cohort"
     returned = []
+
+    def recorded(*args, **kwargs):
+        returned.append(generate(*args, **kwargs))
+        return returned[-1]
+
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(sc, "generate", lambda *a, **k: returned.append(generate(*a, **k)) or returned[-1])
+        mp.setattr(sc, "generate", recorded)
         assert sc.main(["--out", str(out), "--seed", str(seed), "--no-figure"]) == 0
     assert len(returned) == 1
     return seed, out, returned[0]
