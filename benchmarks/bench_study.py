@@ -12,8 +12,9 @@
 3. ``neckjax study`` end to end (60 runs, analysis, tables and figures; process start to files
    written): the first call with empty compilation caches, then the cached call.
 4. The gradient of a trajectory loss over the mild impacts with respect to log-factors on all six
-   parameters of the 80 ligaments (480 numbers), by reverse mode through the solver, against the
-   forward pass of the same loss: compile and run times apart.
+   parameters of the 80 ligaments (480 numbers), by reverse mode through the fitter's solver
+   (Tsit5 with the replay adjoint, the general default), against the forward pass of the same
+   loss: compile and run times apart.
 
 Every neckjax time is turned into a per-core ratio, OpenSim's serial time / (neckjax's time x the
 cores the process may use), so that a machine with more cores gains nothing from them. Results
@@ -161,7 +162,9 @@ def gradient(n, conditions):
     from neckjax.study import runs as S
 
     base, mstack, sc, runs = study_batch(n, conditions)
-    opts = S.study_options()
+    # the fitter's solver (the general default, Tsit5 with the replay adjoint), not the study's
+    # Rosenbrock solver, whose reverse mode is diffrax's checkpointed adjoint
+    opts = S.study_options(solver=S.Options.solver, rtol=S.Options.rtol, atol=S.Options.atol)
     n_lig = len(base.topology.ligament_names)
 
     def trajectories(logf, models, scs):
@@ -203,7 +206,7 @@ def main(argv=None):
     p.add_argument("--name", default=None, help="results file bench_study_<name>.json (default bench_study.json)")
     a = p.parse_args(argv)
     res = {"machine": machine(), "cores": CORES, "load_before": load(), "t_end_s": T_END, "program_store": True,
-           "solver": dict(S.STUDY_SOLVER, name="tsit5"), "opensim": {}, "neckjax": {}, "per_core": {}}
+           "solver": dict(S.STUDY_SOLVER), "opensim": {}, "neckjax": {}, "per_core": {}}
     groups = {"mild": (a.mild, S.MILD_CONDITIONS), "football": (a.football, S.FOOTBALL_CONDITIONS)}
     for g, (n, conds) in groups.items():
         if n:

@@ -24,9 +24,12 @@ def whole_study(model):
 
 @pytest.fixture(scope="module")
 def one_subject(model):
+    """The first subject's six runs, on six lanes: one run per lane (on the default eight, two
+    lanes would step for nothing and cost a third more; the lane width changes only rounding,
+    which test_impulse_shares_do_not_depend_on_rounding bounds)."""
     coh = read_cohort(default_cohort_dir())
     coh = dataclasses.replace(coh, subjects=coh.subjects.iloc[:1])
-    return coh, run_study(model, coh, log=lambda *a: None)
+    return coh, run_study(model, coh, log=lambda *a: None, lanes=6)
 
 
 def _least_residual(A, b, lo, hi):
@@ -262,8 +265,8 @@ def _share_table(res):
 
 
 def _rounding_check(model, cohort, base, variants=("rtol 1e-8", "2 lanes")):
-    """Shares of ``base`` (the study's solver, 8 lanes) against rtol 1e-8 (8 lanes) and against 2
-    lanes (the study's solver): the largest move per condition, in percentage points."""
+    """Shares of ``base`` (the study's solver) against rtol 1e-8 (8 lanes) and against 2 lanes
+    (the study's solver): the largest move per condition, in percentage points."""
     from neckjax.simulate.ode import Options
 
     ref = _share_table(base)
@@ -281,8 +284,8 @@ def _rounding_check(model, cohort, base, variants=("rtol 1e-8", "2 lanes")):
 
 def test_impulse_shares_do_not_depend_on_rounding(model, one_subject):
     """Must show (first subject here, every subject in the slow test below): the impulse shares
-    move by less than 0.2 percentage points between lane widths 8 and 2 (which round differently,
-    docs/sweeps.md), in every condition. The tolerance half of the check (the study's solver
+    move by less than 0.2 percentage points between lane widths 6 and 2 here, 8 and 2 there (which
+    round differently, docs/sweeps.md), in every condition. The tolerance half of the check (the study's solver
     against another tolerance) is the accuracy contract's here
     (test_first_subject_meets_the_accuracy_contract: against Dopri8 at rtol 1e-10); the slow test
     runs both."""
@@ -311,7 +314,7 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
     """The accuracy contract (neckjax.study.accuracy): the study's solver (STUDY_SOLVER) against
     Dopri8 at rtol 1e-10 on the first subject's six runs: every coordinate within 1e-4 rad at
     every 1 ms sample, every impulse share within 0.2 percentage points, every peak head kinematic
-    within 1e-3 relative (measured on all 60 runs: 3.3e-6 rad, 1.6e-5 points, 5.9e-6)."""
+    within 1e-3 relative (measured on all 60 runs: 4.4e-5 rad, 3.9e-4 points, 4.0e-5)."""
     _, res = one_subject
     assert len(res["runs"]) == 6
     _meets_contract(res)
@@ -320,7 +323,7 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
 @pytest.mark.slow  # uses the whole default study (shared with the tests above)
 def test_default_study_meets_the_accuracy_contract(whole_study):
     """Must show: all 60 runs of the default study (neckjax.study.STUDY_SOLVER) meet the whole
-    contract (measured: 3.3e-6 rad, 1.6e-5 points, 5.9e-6 relative; docs/solver.md)."""
+    contract (measured: 4.4e-5 rad, 3.9e-4 points, 4.0e-5 relative; docs/solver.md)."""
     assert len(whole_study["runs"]) == 60
     _meets_contract(whole_study)
 

@@ -313,10 +313,11 @@ def test_cohort_sweep_extension_runs_are_planar(model, tmp_path, subjects):
     keep it cheap: the locking holds from the first step. Two subjects in the default tier, all
     ten in the slow tier."""
     spec = {"cohort": "default", "conditions": ["extension_relaxed", "extension_cocontracted", "football_extension"],
-            "t_end": 0.1, "output_dt": 0.002, "impulses": False, "lanes": 8}
+            "t_end": 0.1, "output_dt": 0.002, "impulses": False}
     if subjects:
         spec["subjects"] = subjects
     n = 3 * (len(subjects) if subjects else 10)
+    spec["lanes"] = min(n, 8)  # one run per lane where there are fewer runs than the default eight
     W.run_sweep(model, spec, tmp_path / "planar", log=lambda *a: None)
     a = pd.read_csv(tmp_path / "planar" / "results.csv", comment="#")
     assert len(a) == n and (a["status"] == 0).all()

@@ -194,6 +194,35 @@ def kinetic_energy(model: Model, q, qd):
     return 0.5 * qd @ (mass_matrix(model, q) @ qd)
 
 
+def _mass_matrix(B, R, J):
+    """M = sum_b Jw^T Ic Jw + m Jc^T Jc from the body Jacobians ``J`` and frames ``R``; with the
+    stacked Jacobians (angular; mass centre) ``Jcat``, the mass centres' offsets ``r`` and the
+    inertias ``Ic`` about them (ground)."""
+    dt = J.dtype
+    r = jnp.einsum("bij,bj->bi", R, B.com)  # origin -> mass centre, ground
+    Ic = jnp.einsum("bij,bjk,blk->bil", R, B.inertia, R)  # about the mass centre, ground
+    Jw, Jv = J[:, :3], J[:, 3:]
+    Jc = Jv + jnp.cross(jnp.swapaxes(Jw, 1, 2), r[:, None, :]).swapaxes(1, 2)  # mass-centre velocity
+    # M as one product: the stacked Jacobians and the block-diagonal inertia diag(Ic, m 1)
+    Jcat = jnp.concatenate([Jw, Jc], axis=1)  # (n_bodies, 6, n_dof)
+    z = jnp.zeros_like(Ic)
+    Lam = jnp.concatenate([jnp.concatenate([Ic, z], -1),
+                           jnp.concatenate([z, B.mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
+    M = jnp.einsum("bsk,bsl->kl", Jcat, jnp.einsum("bst,btl->bsl", Lam, Jcat))
+    return M, Jcat, r, Ic
+
+
+def jacobian_mass_matrix(model: Model, R, J, free=None):
+    """The mass matrix of :func:`jacobian_dynamics` (fixed root) from the frames and body
+    Jacobians; with ``free``, masked as that function masks it (a locked dof's row and column
+    are the identity's)."""
+    M = _mass_matrix(model.bodies, R, J)[0]
+    if free is not None:
+        f = jnp.asarray(free, J.dtype)
+        M = M * f[:, None] * f[None, :] + jnp.diag(1.0 - f)
+    return M
+
+
 def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None, base_v=None, base_a=None):
     """Forward dynamics qdd = M^-1 (tau - C) of the tree from its kinematics in the root's frame:
     a fixed root (ground), or a root moving as prescribed (``base_v``, ``base_a``).
@@ -228,17 +257,7 @@ def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None, base_v=Non
     path, before = jnp.asarray(path, dt), jnp.asarray(before, dt)
     twist = jnp.einsum("bsk,k->bs", J, u)
     w, v = twist[:, :3], twist[:, 3:]
-    r = jnp.einsum("bij,bj->bi", R, B.com)  # origin -> mass centre, ground
-    Ic = jnp.einsum("bij,bjk,blk->bil", R, B.inertia, R)  # about the mass centre, ground
-    Jw, Jv = J[:, :3], J[:, 3:]
-    Jc = Jv + jnp.cross(jnp.swapaxes(Jw, 1, 2), r[:, None, :]).swapaxes(1, 2)  # mass-centre velocity
-    # M = sum_b Jw^T Ic Jw + m Jc^T Jc as one product: the stacked Jacobians (angular; mass centre)
-    # and the block-diagonal inertia diag(Ic, m 1)
-    Jcat = jnp.concatenate([Jw, Jc], axis=1)  # (n_bodies, 6, n_dof)
-    z = jnp.zeros_like(Ic)
-    Lam = jnp.concatenate([jnp.concatenate([Ic, z], -1),
-                           jnp.concatenate([z, B.mass[:, None, None] * jnp.eye(3, dtype=dt)], -1)], -2)
-    M = jnp.einsum("bsk,bsl->kl", Jcat, jnp.einsum("bst,btl->bsl", Lam, Jcat))
+    M, Jcat, r, Ic = _mass_matrix(B, R, J)
     # velocity-product accelerations Jdot u: angular (alpha0) and of each origin (a0)
     wp, vp, op = w[joint_parent], v[joint_parent], o[joint_parent]
     Om = wp + before @ (W * u[:, None])  # angular velocity of the frame each axis is fixed in
@@ -277,6 +296,16 @@ def solve_spd(M, b):
     wait for it, which deadlocks when every pool thread is running a device's program (one host
     device per core, as ``neckjax.sweep.run`` uses).
     """
+    return _gauss_jordan(M, b[:, None])[:, 0]
+
+
+def solve_spd_many(M, B):
+    """X = M^-1 B for a symmetric positive definite M and columns B, (n, m): :func:`solve_spd`
+    with every column at once."""
+    return _gauss_jordan(M, B)
+
+
+def _gauss_jordan(M, B):
     n = M.shape[-1]
     rows = jnp.arange(n)
 
@@ -288,8 +317,8 @@ def solve_spd(M, b):
         # update of row k in place would add a copy of A and index checks to every turn)
         return jnp.where((rows == k)[:, None], r[None, :], A - col[:, None] * r[None, :])
 
-    A = jax.lax.fori_loop(0, n, eliminate, jnp.concatenate([M, b[:, None]], axis=1))
-    return A[:, n]
+    A = jax.lax.fori_loop(0, n, eliminate, jnp.concatenate([M, B], axis=1))
+    return A[:, n:]
 
 
 def coupled_accelerations(model: Model, P, q, qd, tau_full, free):

@@ -445,13 +445,18 @@ def initial_state(model, options: Options, scenario: Scenario) -> State:
 
 # diffrax is imported where a solve is built, not with this module: a command that runs a stored
 # program (neckjax.core.executables) never needs it, and it is 0.6 s of start-up
-SOLVER_NAMES = ("tsit5", "bosh3", "dopri8", "dopri5", "kvaerno5")
+SOLVER_NAMES = ("tsit5", "bosh3", "dopri8", "dopri5", "kvaerno5", "ros34pw2")
 
 
 def make_solver(name: str):
-    """A new diffrax solver of the name (one of :data:`SOLVER_NAMES`)."""
+    """A new diffrax solver of the name (one of :data:`SOLVER_NAMES`; "ros34pw2":
+    :class:`neckjax.simulate.rosenbrock.RosenbrockRate`)."""
     import diffrax
 
+    if name == "ros34pw2":
+        from .rosenbrock import RosenbrockRate, first_stage
+
+        return RosenbrockRate(first=first_stage)
     return {"tsit5": diffrax.Tsit5, "bosh3": diffrax.Bosh3, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
             "kvaerno5": diffrax.Kvaerno5}[name]()
 

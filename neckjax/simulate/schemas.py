@@ -58,7 +58,8 @@ class Load(Schema):
 class Solver(Schema):
     """The ODE solver and its step-size controller."""
 
-    name: SolverName = Field(None, description="tsit5 (default), bosh3, dopri5, dopri8 or kvaerno5 (implicit).")
+    name: SolverName = Field(None, description="tsit5 (default), bosh3, dopri5, dopri8, kvaerno5 (implicit) or "
+                             "ros34pw2 (Rosenbrock-W, implicit in the damping; the study's).")
     rtol: Positive = Field(None, description="Relative tolerance of the step-size controller (default 1e-6).")
     atol: Positive = Field(None, description="Absolute tolerance of the step-size controller (default 1e-8).")
     max_steps: PositiveInt = Field(None, description="The solver's step budget (default 30000).")
