@@ -205,8 +205,9 @@ def main(argv=None):
     p.add_argument("--no-command", action="store_true", help="leave out `neckjax study` end to end")
     p.add_argument("--name", default=None, help="results file bench_study_<name>.json (default bench_study.json)")
     a = p.parse_args(argv)
+    solver = {"name": S.STUDY_SOLVER["solver"], **{k: v for k, v in S.STUDY_SOLVER.items() if k != "solver"}}
     res = {"machine": machine(), "cores": CORES, "load_before": load(), "t_end_s": T_END, "program_store": True,
-           "solver": dict(S.STUDY_SOLVER), "opensim": {}, "neckjax": {}, "per_core": {}}
+           "solver": solver, "opensim": {}, "neckjax": {}, "per_core": {}}
     groups = {"mild": (a.mild, S.MILD_CONDITIONS), "football": (a.football, S.FOOTBALL_CONDITIONS)}
     for g, (n, conds) in groups.items():
         if n:
