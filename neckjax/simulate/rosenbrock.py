@@ -1,17 +1,19 @@
-"""A Rosenbrock-W solver that is linearly implicit in the ligaments' rate term alone.
+"""A Rosenbrock-W solver that is linearly implicit in the elements' damping.
 
 The ligaments' rate law (eq. 4) makes each loaded ligament a steep damper just above 10 mm/s,
-and on vertebrae of a few kg cm² that damping sets the solve's stiff eigenvalues: an explicit
-solver's steps are bounded by its stability, not by its accuracy (docs/solver.md). A
-Rosenbrock-W method stays of its order with *any* matrix in place of the Jacobian, so this one
-uses only the part of the Jacobian that is stiff, in the speeds' equations:
+and the muscles' force-velocity curves damp too; on vertebrae of a few kg cm² that damping sets
+the solve's stiff eigenvalues (to −1.9e5 /s in a football impact), so an explicit solver's steps
+are bounded by its stability, not by its accuracy (docs/solver.md). A Rosenbrock-W method stays
+of its order with *any* matrix in place of the Jacobian, so this one uses only the stiff part of
+the Jacobian, in the speeds' equations:
 
-    d(q̈)/du ≈ A = -M⁻¹ K,     K = J_lᵀ diag(∂F/∂v) J_l,
+    d(q̈)/du ≈ A = −M⁻¹ K,     K = Σ_e J_eᵀ diag(∂F_e/∂v_e) J_e,
 
-with ``M`` the mass matrix, ``J_l`` the ligaments' lengthening speeds' Jacobian (n_ligaments ×
-n_dof) and ``∂F/∂v`` each ligament's force slope with its lengthening speed, all at the step's
-start. The coordinates' and fibres' equations are explicit (their block of W is the identity).
-Each stage then solves with ``S = M + h γ K``, symmetric positive definite:
+with ``M`` the mass matrix, ``J_e`` the lengthening speeds' Jacobians (elements × n_dof) of the
+ligaments and of rigid-tendon muscles, and ``∂F/∂v`` each element's tension slope with its
+lengthening speed, all at the step's start. The coordinates' and fibres' equations are explicit
+(their block of W is the identity). Each stage solves with ``S = M + h γ K``, symmetric positive
+definite:
 
     k_q,i = h q̇(Y_i),      k_u,i = S⁻¹ (h M ü(Y_i) − h K Σ_{j<i} γ_ij k_u,j),
     Y_i = y₀ + Σ_{j<i} α_ij k_j,      y₁ = y₀ + Σ b_i k_i.
@@ -81,10 +83,10 @@ class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
 
 
 class RosenbrockRate(diffrax.AbstractAdaptiveSolver):
-    """ROS34PW2, linearly implicit in the ligaments' rate term (module docstring).
+    """ROS34PW2, linearly implicit in the damping (module docstring).
 
-    ``first(t, y, args) -> (dy, M, K)``: the vector field with the masked mass matrix and
-    rate-term matrix at a state (one evaluation of the stages, :func:`first_stage`).
+    ``first(t, y, args) -> (dy, M, K)``: the vector field with the masked mass and damping
+    matrices at a state (one evaluation of the stages: :func:`first_stage`).
     """
 
     first: Callable = eqx.field(static=True)
