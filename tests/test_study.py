@@ -314,7 +314,7 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
     """The accuracy contract (neckjax.study.accuracy): the study's solver (STUDY_SOLVER) against
     Dopri8 at rtol 1e-10 on the first subject's six runs: every coordinate within 1e-4 rad at
     every 1 ms sample, every impulse share within 0.2 percentage points, every peak head kinematic
-    within 1e-3 relative (measured on all 60 runs: 4.4e-5 rad, 3.9e-4 points, 4.0e-5)."""
+    within 1e-3 relative (measured on all 60 runs: 4.4e-5 rad, 3.9e-4 points, 4.1e-5)."""
     _, res = one_subject
     assert len(res["runs"]) == 6
     _meets_contract(res)
@@ -323,7 +323,7 @@ def test_first_subject_meets_the_accuracy_contract(one_subject):
 @pytest.mark.slow  # uses the whole default study (shared with the tests above)
 def test_default_study_meets_the_accuracy_contract(whole_study):
     """Must show: all 60 runs of the default study (neckjax.study.STUDY_SOLVER) meet the whole
-    contract (measured: 4.4e-5 rad, 3.9e-4 points, 4.0e-5 relative; docs/solver.md)."""
+    contract (measured: 4.4e-5 rad, 3.9e-4 points, 4.1e-5 relative; docs/solver.md)."""
     assert len(whole_study["runs"]) == 60
     _meets_contract(whole_study)
 

@@ -135,20 +135,28 @@ class RosenbrockRate(diffrax.AbstractAdaptiveSolver):
         return y1, y_error, dense_info, None, diffrax.RESULTS.successful
 
 
-def point_jacobian(kin, bodies: tuple[int, ...], x):
-    """d(velocity)/du of points ``x`` (n, 3) fixed in ``bodies``, (n, 3, n_dof): a point on body
-    b moves with J_v[b] u + (J_ω[b] u) × (x − o_b) (``kin``: the element kinematics)."""
-    Jw, Jv = kin.J[:, :3], kin.J[:, 3:]
-    r = x - K_.gather(bodies, kin.o)
-    return K_.gather(bodies, Jv) + jnp.cross(jnp.swapaxes(K_.gather(bodies, Jw), 1, 2), r[:, None, :]).swapaxes(1, 2)
+def _speed_rows(kin, bodies_a, xa, bodies_b, xb, d):
+    """d(d · (v_b − v_a))/d(body twists): for points ``xa`` on ``bodies_a`` and ``xb`` on
+    ``bodies_b`` and unit vectors ``d`` (n, 3), the rows (n, n_bodies * 6) that the stacked body
+    Jacobians turn into lengthening-speed Jacobians. A point x on body b moves with
+    J_v[b] u + (J_ω[b] u) × (x − o_b), so d · v = (r × d) · ω + d · v_o: the 6-vector (r × d, d)
+    in body b's slot."""
+    nb = kin.J.shape[0]
+
+    def rows(bodies, x):
+        w = jnp.concatenate([jnp.cross(x - K_.gather(bodies, kin.o), d), d], axis=-1)  # (n, 6)
+        onehot = jnp.asarray(np.eye(nb)[list(bodies)], w.dtype)  # (n, n_bodies), a constant
+        return (onehot[:, :, None] * w[:, None, :]).reshape(len(bodies), nb * 6)
+
+    return rows(bodies_b, xb) - rows(bodies_a, xa)
 
 
 def ligament_speed_jacobian(topology, kin):
     """d(lengthening speed)/du of every ligament, (n_ligaments, n_dof): dir · (v₂ − v₁)."""
     b1 = tuple(i for i, _ in topology.ligament_bodies)
     b2 = tuple(j for _, j in topology.ligament_bodies)
-    return jnp.einsum("li,lik->lk", kin.lig_dir,
-                      point_jacobian(kin, b2, kin.lig_point_2) - point_jacobian(kin, b1, kin.lig_point_1))
+    rows = _speed_rows(kin, b1, kin.lig_point_1, b2, kin.lig_point_2, kin.lig_dir)
+    return rows @ kin.J.reshape(-1, kin.J.shape[-1])
 
 
 def muscle_speed_jacobian(topology, kin):
@@ -157,9 +165,9 @@ def muscle_speed_jacobian(topology, kin):
     a = tuple(topology.point_body[s[0]] for s in topology.segments)
     b = tuple(topology.point_body[s[1]] for s in topology.segments)
     owner = tuple(topology.point_muscle[s[0]] for s in topology.segments)
-    seg = jnp.einsum("si,sik->sk", kin.seg_dir,
-                     point_jacobian(kin, b, kin.seg_point_b) - point_jacobian(kin, a, kin.seg_point_a))
-    return K_.scatter_sum(owner, seg, len(topology.muscle_names))
+    rows = K_.scatter_sum(owner, _speed_rows(kin, a, kin.seg_point_a, b, kin.seg_point_b, kin.seg_dir),
+                          len(topology.muscle_names))
+    return rows @ kin.J.reshape(-1, kin.J.shape[-1])
 
 
 def first_stage(t, y, args):
