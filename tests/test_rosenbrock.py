@@ -62,8 +62,8 @@ def _fixed_steps(damping, K_factor, n, t_end=1.0):
 def test_third_order_with_any_damping_matrix(K_factor):
     """Global error at t = 1 s falls as h^3 (ratio 8 per halving; measured 7.8-8.2) whether W
     holds the exact damping, none (W = I: the stages are explicit) or 2.5 times too much; the
-    dense output at mid-steps is of third order too; the embedded error estimate is of the
-    local error's size."""
+    dense output at mid-steps is of third order too; the embedded error estimate is nonzero
+    and small."""
     c = 0.8
     q_ex, u_ex = _exact(c, 1.0)
     errs, mid_errs = [], []

@@ -217,10 +217,12 @@ def jacobian_mass_matrix(model: Model, R, J, free=None):
     Jacobians; with ``free``, masked as that function masks it (a locked dof's row and column
     are the identity's)."""
     M = _mass_matrix(model.bodies, R, J)[0]
-    if free is not None:
-        f = jnp.asarray(free, J.dtype)
-        M = M * f[:, None] * f[None, :] + jnp.diag(1.0 - f)
-    return M
+    return M if free is None else _lock(M, jnp.asarray(free, J.dtype))
+
+
+def _lock(M, f):
+    """M with a locked dof's (f = 0) row and column those of the identity."""
+    return M * f[:, None] * f[None, :] + jnp.diag(1.0 - f)
 
 
 def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None, base_v=None, base_a=None):
@@ -282,7 +284,7 @@ def jacobian_dynamics(model: Model, R, o, J, W, C, u, tau, free=None, base_v=Non
     rhs = tau - bias
     if free is not None:
         f = jnp.asarray(free, dt)
-        M = M * f[:, None] * f[None, :] + jnp.diag(1.0 - f)
+        M = _lock(M, f)
         rhs = rhs * f
     return solve_spd(M, rhs)
 

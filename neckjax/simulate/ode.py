@@ -288,6 +288,25 @@ def muscle_activation(model: Model, scenario: Scenario, t):
     return jnp.minimum(a, 1.0)
 
 
+def muscle_law_args(model: Model, scenario: Scenario, t, kin: ElementKinematics, speed=None):
+    """The positional arguments of the muscle laws (``neckjax.forces.muscle``) at ``kin``, with
+    the path lengthening speeds ``speed`` (default: the kinematics' own)."""
+    M = model.muscles
+    return (M.max_isometric_force, M.optimal_fiber_length, M.tendon_slack_length, M.pennation_angle_at_optimal,
+            MAX_CONTRACTION_VELOCITY, kin.muscle_length, kin.muscle_speed if speed is None else speed,
+            muscle_activation(model, scenario, t))
+
+
+def ligament_tensions(model: Model, options: Options, kin: ElementKinematics, speed=None):
+    """Every ligament's tension (N) at ``kin``, with the lengthening speeds ``speed`` (default:
+    the kinematics' own); m_rate 0 where the options turn the rate law off."""
+    L = model.ligaments
+    m_rate = L.m_rate if options.ligament_rate else jnp.zeros_like(L.m_rate)
+    return ligament_force(kin.ligament_length, kin.ligament_speed if speed is None else speed, L.rest_length,
+                          L.area, L.toe_strain, L.E_toe, L.E_lin, m_rate, log_base=options.log_base,
+                          smooth=options.smooth_ligaments)
+
+
 def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: ElementKinematics,
                    fiber, base_R=None) -> ElementForces:
     """Forces stage: every force law at the element kinematics ``kin``.
@@ -295,21 +314,16 @@ def element_forces(model: Model, options: Options, scenario: Scenario, t, kin: E
     ``base_R``: orientation of a free torso (the kinematics are then in its frame); a prescribed
     torso motion's is read from the scenario.
     """
-    M, L = model.muscles, model.ligaments
     dt = kin.com.dtype
     mf, fiber_rate = None, jnp.zeros_like(fiber)
     if options.muscles != "none":
-        common = (M.max_isometric_force, M.optimal_fiber_length, M.tendon_slack_length,
-                  M.pennation_angle_at_optimal, MAX_CONTRACTION_VELOCITY, kin.muscle_length,
-                  kin.muscle_speed, muscle_activation(model, scenario, t))
+        common = muscle_law_args(model, scenario, t, kin)
         if options.muscles == "rigid":
             mf = muscle_law.rigid_tendon_force(*common, fiber_damping=scenario.fiber_damping)
         else:
             mf, fiber_rate = muscle_law.compliant_tendon(*common, fiber, fiber_damping=scenario.fiber_damping)
     if options.ligaments:
-        m_rate = L.m_rate if options.ligament_rate else jnp.zeros_like(L.m_rate)
-        lig = ligament_force(kin.ligament_length, kin.ligament_speed, L.rest_length, L.area, L.toe_strain,
-                             L.E_toe, L.E_lin, m_rate, log_base=options.log_base, smooth=options.smooth_ligaments)
+        lig = ligament_tensions(model, options, kin)
     else:
         lig = jnp.zeros_like(kin.ligament_length)
     if options.bushings and model.topology.bushing_names:

@@ -41,7 +41,6 @@ import numpy as np
 
 from ..dynamics import rigid_body as dynamics
 from ..forces import muscle as muscle_law
-from ..forces.ligament import ligament_force
 from ..kinematics import chain as K_
 
 GAMMA = 4.3586652150845900e-01
@@ -176,7 +175,7 @@ def first_stage(t, y, args):
     muscles (their tensions' slopes with their lengthening speeds: the rate law's derivative,
     zero below its 10 mm/s threshold and for slack ligaments; the muscles' force-velocity
     curve and fibre damping), all from one evaluation of the element kinematics."""
-    from .ode import MAX_CONTRACTION_VELOCITY, muscle_activation, stages, tree_of
+    from .ode import ligament_tensions, muscle_law_args, stages, tree_of
 
     model, scenario, options = args
     tree, P = tree_of(model)
@@ -188,20 +187,13 @@ def first_stage(t, y, args):
     K = jnp.zeros_like(M)
     slope = lambda force, v: jax.jvp(force, (v,), (jnp.ones_like(v),))[1]  # elementwise laws
     if options.ligaments and topo.ligament_names:
-        L = tree.ligaments
-        m_rate = L.m_rate if options.ligament_rate else jnp.zeros_like(L.m_rate)
-        c = slope(lambda v: ligament_force(kin.ligament_length, v, L.rest_length, L.area, L.toe_strain, L.E_toe,
-                                           L.E_lin, m_rate, log_base=options.log_base,
-                                           smooth=options.smooth_ligaments), kin.ligament_speed)
+        c = slope(lambda v: ligament_tensions(tree, options, kin, v), kin.ligament_speed)
         Jl = ligament_speed_jacobian(topo, kin)
         K = K + (Jl * c[:, None]).T @ Jl
     if options.muscles == "rigid":
-        Mu = tree.muscles
-        a = muscle_activation(tree, scenario, t)
-        c = slope(lambda v: muscle_law.rigid_tendon_force(
-            Mu.max_isometric_force, Mu.optimal_fiber_length, Mu.tendon_slack_length, Mu.pennation_angle_at_optimal,
-            MAX_CONTRACTION_VELOCITY, kin.muscle_length, v, a, fiber_damping=scenario.fiber_damping).total,
-            kin.muscle_speed)
+        c = slope(lambda v: muscle_law.rigid_tendon_force(*muscle_law_args(tree, scenario, t, kin, v),
+                                                          fiber_damping=scenario.fiber_damping).total,
+                  kin.muscle_speed)
         Jm = muscle_speed_jacobian(topo, kin)
         K = K + (Jm * c[:, None]).T @ Jm
     f = scenario.free
