@@ -25,10 +25,10 @@ def _oscillator(damping, K_factor):
         return ode.State(q=y.u, u=(-STIFF * y.q - damping * y.u + FORCE * jnp.cos(OMEGA * t)) / MASS,
                          fiber=jnp.zeros(0))
 
-    def first(t, y, args):
-        return vf(t, y, args), jnp.full((1, 1), MASS), jnp.full((1, 1), K_factor * damping)
+    def matrices(t, y, args, aux):
+        return jnp.full((1, 1), MASS), jnp.full((1, 1), K_factor * damping)
 
-    return vf, first
+    return vf, matrices
 
 
 def _exact(damping, t):
@@ -45,8 +45,9 @@ def _exact(damping, t):
 
 
 def _fixed_steps(damping, K_factor, n, t_end=1.0):
-    vf, first = _oscillator(damping, K_factor)
-    solver, term = RB.RosenbrockRate(first=first), diffrax.ODETerm(vf)
+    vf, matrices = _oscillator(damping, K_factor)
+    solver = RB.RosenbrockRate(rates=lambda t, y, args: (vf(t, y, args), None), matrices=matrices)
+    term = diffrax.ODETerm(vf)
     step = jax.jit(lambda t0, t1, y: solver.step(term, t0, t1, y, None, None, False))
     y = ode.State(q=jnp.ones(1), u=jnp.zeros(1), fiber=jnp.zeros(0))
     h = t_end / n

@@ -468,9 +468,9 @@ def make_solver(name: str):
     import diffrax
 
     if name == "ros34pw2":
-        from .rosenbrock import RosenbrockRate, first_stage
+        from .rosenbrock import RosenbrockRate, damping_matrices, stage_rates
 
-        return RosenbrockRate(first=first_stage)
+        return RosenbrockRate(rates=stage_rates, matrices=damping_matrices)
     return {"tsit5": diffrax.Tsit5, "bosh3": diffrax.Bosh3, "dopri8": diffrax.Dopri8, "dopri5": diffrax.Dopri5,
             "kvaerno5": diffrax.Kvaerno5}[name]()
 

@@ -84,11 +84,14 @@ class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
 class RosenbrockRate(diffrax.AbstractAdaptiveSolver):
     """ROS34PW2, linearly implicit in the damping (module docstring).
 
-    ``first(t, y, args) -> (dy, M, K)``: the vector field with the masked mass and damping
-    matrices at a state (one evaluation of the stages: :func:`first_stage`).
+    ``rates(t, y, args) -> (dy, aux)``: the vector field at a state and what ``matrices`` needs
+    of its evaluation (:func:`stage_rates`); ``matrices(t, y, args, aux) -> (M, K)``: the masked
+    mass and damping matrices there (:func:`damping_matrices`). The four stages run in one loop,
+    the first also forming the matrices, so the program holds one evaluation of the vector field.
     """
 
-    first: Callable = eqx.field(static=True)
+    rates: Callable = eqx.field(static=True)
+    matrices: Callable = eqx.field(static=True)
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar = RosenbrockInterpolation
 
@@ -107,26 +110,29 @@ class RosenbrockRate(diffrax.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
         h = t1 - t0
-        f0, M, K = self.first(t0, y0, args)
-        Sinv = _inverse_spd(M + (h * float(GAMMA)) * K)
-
-        def increment(f, gamma_sum_u):
-            """k_i from the stage's vector field f and sum_j gamma_ij k_u,j."""
-            ku = Sinv @ (h * (M @ f.u) - h * (K @ gamma_sum_u))
-            return eqx.tree_at(lambda s: s.u, jax.tree.map(lambda x: h * x, f), ku)
-
-        k1 = increment(f0, jnp.zeros_like(y0.u))
-        ks = jax.tree.map(lambda k: jnp.zeros((4,) + k.shape, k.dtype).at[0].set(k), k1)
         alpha, gammas = jnp.asarray(ALPHA, h.dtype), jnp.asarray(GAMMAS, h.dtype)
         times = jnp.asarray(STAGE_TIMES, h.dtype)
+        n = y0.u.shape[-1]
 
-        def stage(i, ks):  # stages 2-4 in a loop: the program holds one more vector field, not three
+        def stage(i, carry):
+            ks, M, K, Sinv = carry
             Yi = jax.tree.map(lambda y, k: y + jnp.tensordot(alpha[i], k, axes=1), y0, ks)
-            f = terms.vf(t0 + times[i] * h, Yi, args)
-            k = increment(f, jnp.tensordot(gammas[i], ks.u, axes=1))
-            return jax.tree.map(lambda a, x: a.at[i].set(x), ks, k)
+            ti = t0 + times[i] * h
+            f, aux = self.rates(ti, Yi, args)
 
-        ks = jax.lax.fori_loop(1, 4, stage, ks)
+            def first():  # the step's matrices, at its start (stage 1: Yi = y0)
+                M, K = self.matrices(ti, Yi, args, aux)
+                return M, K, _inverse_spd(M + (h * float(GAMMA)) * K)
+
+            M, K, Sinv = jax.lax.cond(i == 0, first, lambda: (M, K, Sinv))
+            # k_i from the stage's vector field f and sum_j gamma_ij k_u,j
+            ku = Sinv @ (h * (M @ f.u) - h * (K @ jnp.tensordot(gammas[i], ks.u, axes=1)))
+            k = eqx.tree_at(lambda s: s.u, jax.tree.map(lambda x: h * x, f), ku)
+            return jax.tree.map(lambda a, x: a.at[i].set(x), ks, k), M, K, Sinv
+
+        ks = jax.tree.map(lambda y: jnp.zeros((4,) + y.shape, y.dtype), y0)
+        eye = jnp.eye(n, dtype=y0.u.dtype)
+        ks = jax.lax.fori_loop(0, 4, stage, (ks, eye, eye, eye))[0]
         b, e = jnp.asarray(B, h.dtype), jnp.asarray(B - B_EMBEDDED, h.dtype)
         y1 = jax.tree.map(lambda y, k: y + jnp.tensordot(b, k, axes=1), y0, ks)
         y_error = jax.tree.map(lambda k: jnp.tensordot(e, k, axes=1), ks)
@@ -151,11 +157,14 @@ def _speed_rows(kin, bodies_a, xa, bodies_b, xb, d):
 
 
 def ligament_speed_jacobian(topology, kin):
-    """d(lengthening speed)/du of every ligament, (n_ligaments, n_dof): dir · (v₂ − v₁)."""
-    b1 = tuple(i for i, _ in topology.ligament_bodies)
-    b2 = tuple(j for _, j in topology.ligament_bodies)
-    rows = _speed_rows(kin, b1, kin.lig_point_1, b2, kin.lig_point_2, kin.lig_dir)
-    return rows @ kin.J.reshape(-1, kin.J.shape[-1])
+    """d(lengthening speed)/du of every ligament, (n_ligaments, n_dof): dir · (v₂ − v₁), each end's
+    6-vector (:func:`_speed_rows`) times its body's Jacobian."""
+    def end(bodies, x):
+        w = jnp.concatenate([jnp.cross(x - K_.gather(bodies, kin.o), kin.lig_dir), kin.lig_dir], axis=-1)
+        return jnp.einsum("ns,nsk->nk", w, K_.gather(bodies, kin.J))
+
+    return (end(tuple(j for _, j in topology.ligament_bodies), kin.lig_point_2)
+            - end(tuple(i for i, _ in topology.ligament_bodies), kin.lig_point_1))
 
 
 def muscle_speed_jacobian(topology, kin):
@@ -169,35 +178,52 @@ def muscle_speed_jacobian(topology, kin):
     return rows @ kin.J.reshape(-1, kin.J.shape[-1])
 
 
-def first_stage(t, y, args):
-    """``(dy, M, K)`` at state ``y`` (module docstring): the vector field, the masked mass matrix
-    and the damping matrix ``K = Σ J_eᵀ diag(∂F/∂v) J_e`` of the ligaments and of rigid-tendon
-    muscles (their tensions' slopes with their lengthening speeds: the rate law's derivative,
-    zero below its 10 mm/s threshold and for slack ligaments; the muscles' force-velocity
-    curve and fibre damping), all from one evaluation of the element kinematics."""
-    from .ode import ligament_tensions, muscle_law_args, stages, tree_of
+def stage_rates(t, y, args):
+    """``(dy, kin)``: the vector field at state ``y`` and the element kinematics it came from."""
+    from .ode import stages, tree_of
 
     model, scenario, options = args
-    tree, P = tree_of(model)
+    _, P = tree_of(model)
     if P is not None or options.free_torso or scenario.torso is not None:
         raise ValueError("the Rosenbrock solver takes the 20-dof model with a fixed torso")
     dy, kin, _, _ = stages(t, y, model, scenario, options)
+    return dy, kin
+
+
+def damping_matrices(t, y, args, kin):
+    """``(M, K)`` at state ``y`` from its element kinematics ``kin`` (module docstring): the masked
+    mass matrix and the damping matrix ``K = Σ J_eᵀ diag(∂F/∂v) J_e`` of the ligaments and of
+    rigid-tendon muscles (their tensions' slopes with their lengthening speeds: the rate law's
+    derivative, zero below its 10 mm/s threshold and for slack ligaments; the muscles'
+    force-velocity curve and fibre damping), as one product over all the elements."""
+    from .ode import ligament_tensions, muscle_law_args, tree_of
+
+    model, scenario, options = args
+    tree, _ = tree_of(model)
     M = dynamics.jacobian_mass_matrix(tree, kin.R, kin.J, free=scenario.free)
     topo = tree.topology
-    K = jnp.zeros_like(M)
     slope = lambda force, v: jax.jvp(force, (v,), (jnp.ones_like(v),))[1]  # elementwise laws
+    Js, cs = [], []
     if options.ligaments and topo.ligament_names:
-        c = slope(lambda v: ligament_tensions(tree, options, kin, v), kin.ligament_speed)
-        Jl = ligament_speed_jacobian(topo, kin)
-        K = K + (Jl * c[:, None]).T @ Jl
+        cs.append(slope(lambda v: ligament_tensions(tree, options, kin, v), kin.ligament_speed))
+        Js.append(ligament_speed_jacobian(topo, kin))
     if options.muscles == "rigid":
-        c = slope(lambda v: muscle_law.rigid_tendon_force(*muscle_law_args(tree, scenario, t, kin, v),
-                                                          fiber_damping=scenario.fiber_damping).total,
-                  kin.muscle_speed)
-        Jm = muscle_speed_jacobian(topo, kin)
-        K = K + (Jm * c[:, None]).T @ Jm
+        cs.append(slope(lambda v: muscle_law.rigid_tendon_force(*muscle_law_args(tree, scenario, t, kin, v),
+                                                                fiber_damping=scenario.fiber_damping).total,
+                        kin.muscle_speed))
+        Js.append(muscle_speed_jacobian(topo, kin))
+    if not Js:
+        return M, jnp.zeros_like(M)
+    Je, c = jnp.concatenate(Js), jnp.concatenate(cs)
     f = scenario.free
-    return dy, M, K * f[:, None] * f[None, :]
+    return M, ((Je * c[:, None]).T @ Je) * f[:, None] * f[None, :]
+
+
+def first_stage(t, y, args):
+    """``(dy, M, K)`` at state ``y``: :func:`stage_rates` and :func:`damping_matrices`, the
+    solver's first stage."""
+    dy, kin = stage_rates(t, y, args)
+    return (dy, *damping_matrices(t, y, args, kin))
 
 
 def _inverse_spd(S):

@@ -30,12 +30,12 @@ MILD_CONDITIONS = ("extension_relaxed", "extension_cocontracted", "lateral_relax
 FOOTBALL_CONDITIONS = ("football_extension", "football_lateral")
 
 # The study's solver settings: the Rosenbrock-W solver that is linearly implicit in the ligaments'
-# and muscles' damping (neckjax.simulate.rosenbrock) with the PI step-size controller at rtol 1e-5,
-# its steps ending at the load's sample times. It meets the accuracy contract
-# (neckjax.study.accuracy) on all 60 runs with half the solver steps of Tsit5 at rtol 1e-6, the
+# and muscles' damping (neckjax.simulate.rosenbrock) with diffrax's integral step-size controller
+# at rtol 5e-6, its steps ending at the load's sample times. It meets the accuracy contract
+# (neckjax.study.accuracy) on all 60 runs with 43 % of the solver steps of Tsit5 at rtol 1e-6, the
 # general default (docs/solver.md).
-STUDY_SOLVER = {"solver": "ros34pw2", "rtol": 1e-5, "atol": 1e-7, "pcoeff": Options.pcoeff,
-                "icoeff": Options.icoeff, "load_breakpoints": Options.load_breakpoints}
+STUDY_SOLVER = {"solver": "ros34pw2", "rtol": 5e-6, "atol": 1e-7, "pcoeff": 0.0, "icoeff": 1.0,
+                "load_breakpoints": Options.load_breakpoints}
 
 
 def study_options(muscles: str = "rigid", **kw) -> Options:
