@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import TEST_XLA_FLAGS
 
-from neckjax.core.executables import Prefetch, compile_cached
+from neckjax.core.executables import Prefetch, compile_cached, compile_cached_many
 
 
 class Params(eqx.Module):
@@ -46,6 +46,27 @@ def test_stored_program_is_loaded_and_gives_the_same_result(tmp_path):
     fixed = compile_cached(program, args, "k", jax.devices()[:1], directory=tmp_path)
     assert not fixed.loaded and np.array_equal(fixed(*args)["y"], ref["y"])
     assert compile_cached(program, args, "k", jax.devices()[:1], directory=tmp_path).loaded
+
+
+def test_programs_compiled_side_by_side_are_stored_and_loaded(tmp_path):
+    """compile_cached_many: two new programs, compiled side by side, each gives its function's
+    result and is stored; a second call loads both; with one of them stored, only the other is
+    compiled."""
+    args = (Params(jnp.arange(3.0), "ab"), jnp.linspace(-1.0, 1.0, 3))
+    other = (Params(jnp.arange(3.0), "abc"), args[1])
+    dev = jax.devices()[:1]
+    double = jax.jit(lambda p, x: {"y": 2.0 * program(p, x)["y"]})
+    specs = [(program, args, "k"), (double, other, "k2")]
+    first = compile_cached_many(specs, dev, directory=tmp_path)
+    assert not any(p.loaded for p in first) and len(list(tmp_path.glob("*.bin"))) == 2
+    again = compile_cached_many(specs, dev, directory=tmp_path)
+    assert all(p.loaded for p in again)
+    mixed = compile_cached_many([specs[0], (double, args, "k2")], dev, directory=tmp_path)
+    assert [p.loaded for p in mixed] == [True, False] and len(list(tmp_path.glob("*.bin"))) == 3
+    assert np.array_equal(mixed[1](*args)["y"], 2.0 * program(*args)["y"])
+    for progs in (first, again):
+        assert np.array_equal(progs[0](*args)["y"], program(*args)["y"])
+        assert np.array_equal(progs[1](*other)["y"], 2.0 * program(*other)["y"])
 
 
 def test_prefetch_loads_the_program_its_hint_led_to(tmp_path):

@@ -189,10 +189,9 @@ def _sample_runs(models, scenarios, options, ts, q, u, fiber, mesh=None):
         models, scenarios, ts, q, u, fiber)
 
 
-def sample_batch(models, scenarios, traj, options, devices=None):
-    """:func:`sample` over runs x output samples (one program per shapes and options), the runs
-    shared out over ``devices`` (default: this process's devices; the batch filled up with
-    copies of its first run to a multiple of their number)."""
+def _sample_inputs(models, scenarios, traj, devices):
+    """The arguments of :func:`_sample_runs` for a batch, filled up with copies of its first run
+    to a multiple of the devices and shared out over them; ``(args, mesh, n)``."""
     args = (models, scenarios, traj.ts, traj.q, traj.u, traj.fiber)
     n = np.shape(traj.q)[0]
     devices = list(devices or jax.local_devices())
@@ -207,9 +206,29 @@ def sample_batch(models, scenarios, traj, options, devices=None):
 
         mesh = jax.make_mesh((n_dev,), ("runs",), devices=devices[:n_dev])
         arrays = jax.device_put(arrays, NamedSharding(mesh, PartitionSpec("runs")))
-    m, s, ts, q, u, fiber = eqx.combine(arrays, static)
-    out = jax.device_get(_sample_runs(m, s, options, ts, q, u, fiber, mesh=mesh))
-    return jax.tree.map(lambda x: x[:n], out)
+    return eqx.combine(arrays, static), mesh, n
+
+
+def sample_program(models, scenarios, traj, options, devices=None) -> tuple:
+    """``(fn, args, key)`` of :func:`sample_batch`'s program for
+    :func:`neckjax.core.executables.compile_cached`: ``traj`` needs only ``ts``, ``q``, ``u``
+    and ``fiber`` of the trajectories' shapes and dtypes (zeros will do), so the program can be
+    compiled before the runs are integrated."""
+    args, mesh, _ = _sample_inputs(models, scenarios, traj, devices)
+    n_dev = 1 if mesh is None else mesh.size
+    return (lambda m, s, ts, q, u, f: _sample_runs(m, s, options, ts, q, u, f, mesh=mesh), args,
+            f"analysis samples|{options!r}|{n_dev}")
+
+
+def sample_batch(models, scenarios, traj, options, devices=None, program=None):
+    """:func:`sample` over runs x output samples (one program per shapes and options), the runs
+    shared out over ``devices`` (default: this process's devices; the batch filled up with
+    copies of its first run to a multiple of their number). ``program``: that program compiled
+    already (:func:`sample_program`)."""
+    (m, s, ts, q, u, fiber), mesh, n = _sample_inputs(models, scenarios, traj, devices)
+    out = (program(m, s, ts, q, u, fiber) if program is not None else
+           _sample_runs(m, s, options, ts, q, u, fiber, mesh=mesh))
+    return jax.tree.map(lambda x: x[:n], jax.device_get(out))
 
 
 def phases(t, alpha, onset):
@@ -308,9 +327,10 @@ def analyse_run(t, s, run, model_topology, onset, moment_arms: str = "rigid"):
                 alpha=al, lin_acc=lin, phases=ph, ext_total=ext_total, ma_muscle=ma_m, ma_ligament=ma_l)
 
 
-def analyse_batch(base, models, scenarios, traj, options, runs, moment_arms: str = "rigid"):
+def analyse_batch(base, models, scenarios, traj, options, runs, moment_arms: str = "rigid", program=None):
     """Analyse every run of a study batch (torso fixed to ground). Returns DataFrames and per-run
-    arrays; ``moment_arms`` as :func:`analyse_run`."""
+    arrays; ``moment_arms`` as :func:`analyse_run`; ``program``: the samples' program compiled
+    already (:func:`sample_program`)."""
     import pandas as pd
 
     if options.free_torso or scenarios.torso is not None:
@@ -318,7 +338,7 @@ def analyse_batch(base, models, scenarios, traj, options, runs, moment_arms: str
                          "it needs the torso fixed")
     if options.bushings:
         raise ValueError("the moment analysis has no bushing contributor: run the study with bushings off")
-    s = sample_batch(models, scenarios, traj, options)
+    s = sample_batch(models, scenarios, traj, options, program=program)
     t = np.asarray(traj.ts[0])
     topo = base.topology
     rows, grows, closure, kin_rows, per_run = [], [], [], [], []

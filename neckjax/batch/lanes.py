@@ -243,16 +243,29 @@ def pack_queues(items: list, costs: list, keys: list, chunk: int, n_dev: int, la
     return list(items) + [items[-1]] * (chunk - len(items)), order, counts
 
 
-def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | None = None, devices=None):
-    """Integrate stacked runs (models and scenarios along a leading axis, one output grid) as
-    one queue per device on ``lanes`` lanes, shared out by ``costs`` / ``keys``
-    (:func:`queue_order`) over ``devices`` (default: the local devices); the trajectories (numpy,
-    a dict of :data:`TRAJECTORY_FIELDS`) come back in the input order. As in a sweep, a run's
-    result depends on the lane width only, not on the other runs, their order or the number of
-    devices."""
-    import jax
+class LanesPlan:
+    """What :func:`integrate_lanes` compiles and runs: ``spec`` = ``(kernel, args, key)`` for
+    :func:`neckjax.core.executables.compile_cached` on ``devices``; :meth:`finish` runs the
+    compiled kernel and returns the trajectories in the input order."""
 
-    from ..core.executables import compile_cached
+    def __init__(self, kernel, args, key, devices, order, n):
+        self.spec, self.devices, self._order, self._n = (kernel, args, key), devices, order, n
+
+    def finish(self, program) -> dict:
+        import jax
+
+        out = jax.device_get(program(*self.spec[1]))
+        back = np.argsort(self._order)
+        out = {k: np.asarray(v)[back][:self._n] for k, v in out.items()}
+        if "fiber" not in out:
+            out["fiber"] = np.zeros(out["q"].shape[:2] + (0,), dtype=out["q"].dtype)
+        return out
+
+
+def plan_lanes(models, scenarios, options, keys, costs=None, lanes: int | None = None, devices=None) -> LanesPlan:
+    """The kernel, arguments and queue order of :func:`integrate_lanes` (same arguments), not yet
+    compiled."""
+    import jax
 
     devices = list(devices or jax.local_devices())
     mesh = device_mesh(devices)
@@ -267,12 +280,18 @@ def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | N
             to_global(counts, mesh))
     ts = np.asarray(scenarios.ts[0])
     kernel = make_kernel(options, mesh, False, ts, lanes, trajectories=True)
-    program = compile_cached(kernel, args, f"trajectory queue kernel|{options!r}|{ts.tobytes().hex()}|{lanes}",
-                             devices)
-    out = jax.device_get(program(*args))
-    back = np.argsort(order)
-    out = {k: np.asarray(v)[back][:n] for k, v in out.items()}
-    if "fiber" not in out:
-        out["fiber"] = np.zeros(out["q"].shape[:2] + (0,), dtype=out["q"].dtype)
-    return out
+    key = f"trajectory queue kernel|{options!r}|{ts.tobytes().hex()}|{lanes}"
+    return LanesPlan(kernel, args, key, devices, order, n)
 
+
+def integrate_lanes(models, scenarios, options, keys, costs=None, lanes: int | None = None, devices=None):
+    """Integrate stacked runs (models and scenarios along a leading axis, one output grid) as
+    one queue per device on ``lanes`` lanes, shared out by ``costs`` / ``keys``
+    (:func:`queue_order`) over ``devices`` (default: the local devices); the trajectories (numpy,
+    a dict of :data:`TRAJECTORY_FIELDS`) come back in the input order. As in a sweep, a run's
+    result depends on the lane width only, not on the other runs, their order or the number of
+    devices."""
+    from ..core.executables import compile_cached
+
+    plan = plan_lanes(models, scenarios, options, keys, costs, lanes, devices)
+    return plan.finish(compile_cached(*plan.spec, plan.devices))

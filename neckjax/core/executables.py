@@ -193,33 +193,65 @@ def compile_cached(fn, args: tuple, key: str, devices, directory: Path | None = 
     earlier; its program is used when it is the one this key names, and the key is remembered for
     its hint.
     """
+    return compile_cached_many([(fn, args, key)], devices, directory, prefetch)[0]
+
+
+def compile_cached_many(specs: list, devices, directory: Path | None = None,
+                        prefetch: Prefetch | None = None) -> list[CachedProgram]:
+    """:func:`compile_cached` for several programs ``specs``, a list of ``(fn, args, key)``, on the
+    same ``devices``: the stored ones are loaded, the others compiled side by side, a thread
+    each (XLA compiles without holding the GIL, so with a core to spare they take about as long
+    as the longest of them), with JAX's persistent cache switched off once for all of them."""
     import jax
 
-    leaves, treedef = jax.tree.flatten(args)
-    flat = jax.jit(lambda *xs: fn(*jax.tree.unflatten(treedef, xs)))
     d = (directory or executable_dir()) if jax.process_count() == 1 else None  # multi-process: not stored
-    path = d / f"{program_key(key, args, devices)}.bin" if d is not None else None
-    loaded = prefetch.take(path) if prefetch is not None else None
-    prefetched = loaded is not None
-    if loaded is None and path is not None and path.is_file():
-        loaded = _load(path, devices)
-    if loaded is not None:
-        program = CachedProgram(loaded, treedef, loaded=True, recompile=lambda: _compile_and_store(flat, leaves, path))
-        program.prefetched = prefetched
-    else:
-        program = CachedProgram(_compile_and_store(flat, leaves, path), treedef, loaded=False)
-    if prefetch is not None and path is not None and path.is_file():
-        prefetch.remember(path)
-    return program
+    programs, todo, paths = [None] * len(specs), [], []
+    for i, (fn, args, key) in enumerate(specs):
+        leaves, treedef = jax.tree.flatten(args)
+        flat = jax.jit(lambda *xs, fn=fn, treedef=treedef: fn(*jax.tree.unflatten(treedef, xs)))
+        path = d / f"{program_key(key, args, devices)}.bin" if d is not None else None
+        loaded = prefetch.take(path) if prefetch is not None else None
+        prefetched = loaded is not None
+        if loaded is None and path is not None and path.is_file():
+            loaded = _load(path, devices)
+        if loaded is not None:
+            programs[i] = CachedProgram(loaded, treedef, loaded=True,
+                                        recompile=lambda f=flat, x=leaves, p=path: _compile_and_store([(f, x, p)])[0])
+            programs[i].prefetched = prefetched
+        else:
+            todo.append((i, flat, leaves, path, treedef))
+        paths.append(path)
+    compiled = _compile_and_store([(flat, leaves, path) for _, flat, leaves, path, _ in todo])
+    for (i, _, _, _, treedef), c in zip(todo, compiled):
+        programs[i] = CachedProgram(c, treedef, loaded=False)
+    for path in paths:
+        if prefetch is not None and path is not None and path.is_file():
+            prefetch.remember(path)
+    return programs
 
 
-def _compile_and_store(flat, leaves, path: Path | None):
-    """Compile ``flat`` for ``leaves``; with a ``path``, afresh (not from JAX's persistent cache,
-    whose executables do not serialize whole) and stored there."""
+def _compile_and_store(items: list) -> list:
+    """Compile each ``(flat, leaves, path)`` of ``items`` (side by side when there are several);
+    with a ``path``, afresh (not from JAX's persistent cache, whose executables do not serialize
+    whole) and stored there."""
     import jax
 
-    if path is None:
-        return flat.lower(*leaves).compile()
+    if not items:
+        return []
+    lowered = None
+
+    def compile_all():
+        nonlocal lowered
+        lowered = [flat.lower(*leaves) for flat, leaves, _ in items]  # tracing holds the GIL
+        if len(lowered) == 1:
+            return [lowered[0].compile()]
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(lowered)) as pool:
+            return list(pool.map(lambda lo: lo.compile(), lowered))
+
+    if all(path is None for _, _, path in items):
+        return compile_all()
     from jax.experimental.compilation_cache import compilation_cache
 
     # JAX decides once per process whether its cache is used: the switch needs that decision reset
@@ -227,10 +259,18 @@ def _compile_and_store(flat, leaves, path: Path | None):
     jax.config.update("jax_enable_compilation_cache", False)
     compilation_cache.reset_cache()
     try:
-        compiled = flat.lower(*leaves).compile()
+        compiled = compile_all()
     finally:
         jax.config.update("jax_enable_compilation_cache", was)
         compilation_cache.reset_cache()
+    for c, (_, _, path) in zip(compiled, items):
+        if path is not None:
+            _store(c, path)
+    return compiled
+
+
+def _store(compiled, path: Path) -> None:
+    """Write ``compiled`` to ``path`` (atomically); nothing when it cannot be serialized or written."""
     try:
         from jax.experimental.serialize_executable import serialize
 
@@ -244,4 +284,3 @@ def _compile_and_store(flat, leaves, path: Path | None):
         os.replace(tmp, path)
     except Exception:  # noqa: BLE001  (not serializable here, or no room: the program still runs)
         pass
-    return compiled

@@ -172,16 +172,28 @@ TYPICAL_STEPS = {"extension_relaxed": 2600, "extension_cocontracted": 4500, "lat
                  "lateral_cocontracted": 1300, "football_extension": 12000, "football_lateral": 12000}
 
 
-def _integrate(models, scenarios, options, runs, devices=None, lanes=None):
-    """Every run, as one queue per local device on 8 vmapped lanes (CPU), the dearest first and the
-    devices given equal work by the typical steps of each condition (the football impacts need
+def _plan(models, scenarios, options, runs, lanes=None):
+    """The queue of every run, one per local device on 8 vmapped lanes (CPU), the dearest first and
+    the devices given equal work by the typical steps of each condition (the football impacts need
     several times the steps of the mild ones); a run's result depends on the lane width only
-    (:func:`neckjax.batch.lanes.integrate_lanes`). Trajectories in the order of ``runs``."""
-    from ..batch.lanes import integrate_lanes
+    (:func:`neckjax.batch.lanes.integrate_lanes`)."""
+    from ..batch.lanes import plan_lanes
 
-    out = integrate_lanes(models, scenarios, options, keys=[r.condition for r in runs],
-                          costs=[TYPICAL_STEPS.get(r.condition) for r in runs], devices=devices, lanes=lanes)
-    return Trajectory(**out)
+    return plan_lanes(models, scenarios, options, keys=[r.condition for r in runs],
+                      costs=[TYPICAL_STEPS.get(r.condition) for r in runs], lanes=lanes)
+
+
+def _shapes_of_trajectory(model, scenarios, options, n: int):
+    """Zeros of the shapes and dtypes of the trajectories of ``n`` runs (for compiling the
+    analysis before the runs are integrated)."""
+    from ..simulate.ode import initial_state
+
+    one = jax.tree.map(lambda x: x[0], scenarios)
+    y = jax.eval_shape(lambda s: initial_state(model, options, s), one)
+    n_t = np.shape(scenarios.ts)[-1]
+    z = lambda k: np.zeros((n, n_t, k), y.q.dtype)  # noqa: E731
+    return Trajectory(ts=np.zeros((n, n_t), y.q.dtype), q=z(y.q.shape[-1]), u=z(y.u.shape[-1]),
+                      fiber=z(y.fiber.shape[-1]), result=None, num_steps=None)
 
 
 def run_study(base: Model, cohort: Cohort, options: Options | None = None, strength_reference: str = "paper",
@@ -204,7 +216,14 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     sc = scenarios(base, runs)
     mstack = stack([scale_model(m, {}) for m in models])
     t1 = time.perf_counter()
-    traj = _integrate(mstack, sc, options, runs, lanes=lanes)
+    # the queue kernel and the analysis' program, compiled side by side (or loaded)
+    from ..core.executables import compile_cached_many
+
+    plan = _plan(mstack, sc, options, runs, lanes=lanes)
+    kernel, sampler = compile_cached_many(
+        [plan.spec, A.sample_program(mstack, sc, _shapes_of_trajectory(base, sc, options, len(runs)), options)],
+        plan.devices)
+    traj = Trajectory(**plan.finish(kernel))
     t_sim = time.perf_counter() - t1
     failed = [f"{r.subject}/{r.condition}" for r, code in zip(runs, traj.result) if code != 0]
     if failed:
@@ -212,7 +231,7 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     log(f"  done in {t_sim:.1f} s; solver steps {int(np.min(traj.num_steps))}-{int(np.max(traj.num_steps))}")
     log("analysing moments and impulses...")
     t2 = time.perf_counter()
-    results = A.analyse_batch(base, mstack, sc, traj, options, runs, moment_arms=moment_arms)
+    results = A.analyse_batch(base, mstack, sc, traj, options, runs, moment_arms=moment_arms, program=sampler)
     t_an = time.perf_counter() - t2
     results["activations"] = activations
     results["runs"] = runs
