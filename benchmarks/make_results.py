@@ -120,9 +120,10 @@ def section_study() -> str:
                          res["per_core"]["mild gradient (against one OpenSim forward pass)"]])
         s = f"## The benchmark of record (`bench_study.py`, `results/{path.name}`)\n\n"
         sv = res["solver"]
+        controller = ("integral controller" if (sv["pcoeff"], sv["icoeff"]) == (0, 1) else
+                      f"PI controller pcoeff {g(sv['pcoeff'])} icoeff {g(sv['icoeff'])}")
         s += (f"OpenSim 4.6 serially (exported subject models, rate-dependent ligaments, rigid tendons) against "
-              f"neckjax with the study's solver ({sv['name']}, PI controller pcoeff {g(sv['pcoeff'])} icoeff "
-              f"{g(sv['icoeff'])}, rtol {g(sv['rtol'])}"
+              f"neckjax with the study's solver ({sv['name']}, {controller}, rtol {g(sv['rtol'])}"
               f"{', steps ending at the load samples' if sv.get('load_breakpoints') else ''}), "
               f"{g(res['t_end_s'] * 1000)} ms runs. Per-core "
               f"ratio: OpenSim's serial time / (neckjax's time × {cores} cores).\n\n")
