@@ -12,7 +12,7 @@ from conftest import REPO
 
 from neckjax.model.build import load_model, scale_model
 from neckjax.simulate.ode import muscle_activation
-from neckjax.study.validate import G0, T1_FILTER_HZ, lowpass, read_subject, run_nbdl, run_specs
+from neckjax.study.validate import T1_FILTER_HZ, lowpass, read_subject, run_specs
 
 SUBJECT = REPO / "data" / "nbdl-15g-frontal" / "subjects" / "PID1636.csv"
 REFLEX = {"activation": {"default": 0.6, "SCM": 0.2}, "latency": 0.02, "rise": 0.01}

@@ -16,11 +16,11 @@ import jax.numpy as jnp
 
 from ..kinematics import chain as K
 from ..model.build import Model
-from . import (
+from . import (  # noqa: F401  (the submodules, as attributes of the package)
     bushing,
     external,
     gravity,
-    ligament,  # noqa: F401
+    ligament,
 )
 
 __all__ = ["gravity_generalized_forces", "bushing_generalized_forces", "bushing_deflections", "body_coms", "potential_energy"]
