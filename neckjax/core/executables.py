@@ -238,10 +238,7 @@ def _compile_and_store(items: list) -> list:
 
     if not items:
         return []
-    lowered = None
-
     def compile_all():
-        nonlocal lowered
         lowered = [flat.lower(*leaves) for flat, leaves, _ in items]  # tracing holds the GIL
         if len(lowered) == 1:
             return [lowered[0].compile()]

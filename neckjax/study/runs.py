@@ -228,7 +228,7 @@ def run_study(base: Model, cohort: Cohort, options: Options | None = None, stren
     failed = [f"{r.subject}/{r.condition}" for r, code in zip(runs, traj.result) if code != 0]
     if failed:
         raise RuntimeError(f"solver failed for {len(failed)} run(s): {', '.join(failed[:5])}")
-    log(f"  done in {t_sim:.1f} s; solver steps {int(np.min(traj.num_steps))}-{int(np.max(traj.num_steps))}")
+    log(f"  done in {t_sim:.1f} s (with the analysis' program); solver steps {int(np.min(traj.num_steps))}-{int(np.max(traj.num_steps))}")
     log("analysing moments and impulses...")
     t2 = time.perf_counter()
     results = A.analyse_batch(base, mstack, sc, traj, options, runs, moment_arms=moment_arms, program=sampler)
